@@ -1,7 +1,7 @@
 #!/bin/sh
 # Download, here (where pip reaches PyPI), the wheels the GPU machine lacks to run LeRobot 0.6.1's
 # PI0Pytorch, PI05Pytorch and VLAFlowMatching (bench/gpu/lerobot_peer.py). They land in .whl/ at
-# the repository root (git-ignored through .git/info/exclude) and travel with `carry: [".whl"]`.
+# the repository root (git-ignored by .gitignore's /.whl/) and travel with `carry: [".whl"]`.
 #
 # The GPU image already has torch 2.11.0, torchvision 0.26, numpy, huggingface_hub, safetensors,
 # einops, opencv, requests, pyyaml, cloudpickle, typing-inspect and accelerate; those are NOT
@@ -15,7 +15,7 @@
 set -eu
 root=$(git -C "$(dirname "$0")" rev-parse --show-toplevel)
 dest="$root/.whl"
-grep -qx '/.whl/' "$root/.git/info/exclude" 2>/dev/null || echo '/.whl/' >>"$root/.git/info/exclude"
+git -C "$root" check-ignore -q .whl/x.whl || { echo "fetch_wheels.sh: .whl/ is not git-ignored (add /.whl/ to .gitignore)" >&2; exit 1; }
 mkdir -p "$dest"
 rm -f "$dest"/*.whl # one version of each, or pip refuses the whole install
 
