@@ -104,9 +104,12 @@ pub mod smolvla;
 pub mod streaming;
 
 #[cfg(test)]
+mod random_tests;
+#[cfg(test)]
 pub(crate) mod testing;
 
 pub use config::{ConfigOverride, LeRobotPiConfig, PiArch, PiConfig, PiVariant};
 pub use error::{MismatchReport, Misshaped, ModelError, Result};
+pub use loader::RandomWeights;
 pub use pi0::{Context, FrameInputs, LayerKv, LoadOptions, LoadedPi, Noise, PiModel, SegmentKv};
 pub use smolvla::{CrossKv, LoadedSmolVla, SmolVlaModel};

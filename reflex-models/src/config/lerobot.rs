@@ -114,16 +114,22 @@ pub struct LeRobotPiConfig {
 }
 
 impl LeRobotPiConfig {
-    /// Reads `config.json`.
+    /// Reads `config.json`: LeRobot's, or the five fields openpi's PyTorch export writes
+    /// ([`OpenpiConfig`]).
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        serde_json::from_str(&text).map_err(|source| ModelError::Json {
+        let json = |source| ModelError::Json {
             path: path.to_path_buf(),
             source,
-        })
+        };
+        if OpenpiConfig::is_openpi(&text) {
+            let o: OpenpiConfig = serde_json::from_str(&text).map_err(json)?;
+            return Ok(o.into_lerobot());
+        }
+        serde_json::from_str(&text).map_err(json)
     }
 
     /// Writes `config.json` (pretty-printed).
@@ -145,6 +151,64 @@ impl LeRobotPiConfig {
             .filter(|(_, f)| f.kind == "VISUAL")
             .map(|(k, _)| k.clone())
             .collect()
+    }
+}
+
+/// The `config.json` of openpi's `convert_jax_model_to_pytorch.py`: no `type`, no features;
+/// `action_dim` is the model's (padded) action width, `action_horizon` the chunk. PI0 and
+/// PI0.5 write the same fields: the loader tells them apart by their tensors (and says so).
+#[derive(Debug, Clone, Deserialize)]
+pub struct OpenpiConfig {
+    /// The model's action width (openpi pads state and actions to it).
+    pub action_dim: usize,
+    /// Actions per chunk.
+    pub action_horizon: usize,
+    /// The VLM's Gemma variant.
+    pub paligemma_variant: String,
+    /// The expert's Gemma variant.
+    pub action_expert_variant: String,
+    /// `bfloat16` or `float32`.
+    #[serde(default = "d_dtype")]
+    pub precision: String,
+    /// Not openpi's: the resolved sizes, for a model whose tensors leave them ambiguous (as in
+    /// LeRobot configs).
+    #[serde(default)]
+    pub arch: Option<PiArch>,
+    /// Every other field, verbatim.
+    #[serde(flatten)]
+    pub other: serde_json::Map<String, serde_json::Value>,
+}
+
+impl OpenpiConfig {
+    /// True for a JSON object with openpi's `action_horizon` and no `type`.
+    pub fn is_openpi(text: &str) -> bool {
+        serde_json::from_str::<serde_json::Value>(text)
+            .is_ok_and(|v| v.get("type").is_none() && v.get("action_horizon").is_some())
+    }
+
+    /// The same model as a LeRobot config of type `pi0` (the tensors overrule the variant).
+    pub fn into_lerobot(self) -> LeRobotPiConfig {
+        let d = self.action_dim;
+        LeRobotPiConfig {
+            kind: "pi0".into(),
+            input_features: Vec::new(),
+            output_features: Vec::new(),
+            paligemma_variant: self.paligemma_variant,
+            action_expert_variant: self.action_expert_variant,
+            dtype: self.precision,
+            chunk_size: self.action_horizon,
+            n_action_steps: self.action_horizon,
+            max_state_dim: d,
+            max_action_dim: d,
+            num_inference_steps: d_steps(),
+            min_period: d_min_period(),
+            max_period: d_max_period(),
+            image_resolution: d_resolution(),
+            empty_cameras: 0,
+            tokenizer_max_length: None,
+            arch: self.arch,
+            other: self.other,
+        }
     }
 }
 
@@ -183,5 +247,38 @@ pub(super) mod ordered_map {
             }
         }
         d.deserialize_map(V(std::marker::PhantomData))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn openpi_export_config_reads_as_pi0_with_its_sizes() {
+        let dir = crate::testing::temp_dir("openpi-config");
+        let path = dir.join("config.json");
+        std::fs::write(
+            &path,
+            r#"{"action_dim": 32, "action_horizon": 10, "paligemma_variant": "gemma_2b",
+               "action_expert_variant": "gemma_300m", "precision": "bfloat16"}"#,
+        )
+        .unwrap();
+        let c = LeRobotPiConfig::from_file(&path).unwrap();
+        assert_eq!(c.kind, "pi0");
+        assert_eq!((c.chunk_size, c.n_action_steps), (10, 10));
+        assert_eq!((c.max_action_dim, c.max_state_dim), (32, 32));
+        assert_eq!(c.dtype, "bfloat16");
+        assert_eq!(c.paligemma_variant, "gemma_2b");
+        // A LeRobot config is not mistaken for one, and openpi's needs its fields.
+        assert!(!OpenpiConfig::is_openpi(
+            r#"{"type": "pi0", "action_horizon": 5}"#
+        ));
+        std::fs::write(&path, r#"{"action_horizon": 10}"#).unwrap();
+        assert!(matches!(
+            LeRobotPiConfig::from_file(&path),
+            Err(ModelError::Json { .. })
+        ));
+        let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -17,7 +17,7 @@ mod smolvla_arch;
 mod smolvlm;
 
 pub use arch::{GemmaArch, PALIGEMMA_VOCAB, PiArch, PiConfig, PiVariant, SiglipArch};
-pub use lerobot::{LeRobotPiConfig, PolicyFeature};
+pub use lerobot::{LeRobotPiConfig, OpenpiConfig, PolicyFeature};
 pub use smolvla::SmolVlaConfig;
 pub use smolvla_arch::{
     ExpertLayerKind, ImageSpecialTokens, LlamaArch, SMOLVLA_ROPE_THETA, SmolVlaArch,

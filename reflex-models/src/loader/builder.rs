@@ -6,6 +6,10 @@
 //! unconvertible tensors. A missing or misshaped tensor is replaced by a one-element placeholder
 //! so construction can continue and find the remaining problems; the placeholder never escapes,
 //! because `finish` fails.
+//!
+//! A session over [`RandomWeights`] instead of a file builds the same tree with seeded random
+//! values of exactly the shapes the construction asks for (no file, nothing missing or
+//! unexpected): full-size models without a checkpoint.
 
 use std::cell::RefCell;
 use std::collections::BTreeSet;
@@ -17,6 +21,7 @@ use burn::prelude::*;
 use burn::tensor::{DType, TensorData};
 
 use super::convert::burn_dtype;
+use super::random::RandomWeights;
 use super::source::TensorSource;
 use crate::error::{MismatchReport, Misshaped, ModelError, Result};
 
@@ -27,10 +32,16 @@ struct State {
     io_error: Option<ModelError>,
 }
 
-/// One loading pass over a [`TensorSource`]: target device and compute dtype plus the record
-/// of what was taken.
+/// Where a session's tensors come from.
+enum Weights<'s> {
+    File(&'s TensorSource),
+    Random(RandomWeights),
+}
+
+/// One loading pass over a [`TensorSource`] (or [`RandomWeights`]): target device and compute
+/// dtype plus the record of what was taken.
 pub struct LoadSession<'s> {
-    source: &'s TensorSource,
+    weights: Weights<'s>,
     device: Device,
     dtype: DType,
     state: RefCell<State>,
@@ -40,7 +51,19 @@ impl<'s> LoadSession<'s> {
     /// Starts a pass that builds tensors on `device` in `dtype` (f32, bf16 or f16).
     pub fn new(source: &'s TensorSource, device: &Device, dtype: DType) -> Self {
         Self {
-            source,
+            weights: Weights::File(source),
+            device: device.clone(),
+            dtype,
+            state: RefCell::new(State::default()),
+        }
+    }
+
+    /// Starts a pass that fills every tensor asked for with `weights` instead of reading a
+    /// file: the checkpoint queries ([`VarBuilder::contains`], [`VarBuilder::shape`]) see an
+    /// empty file.
+    pub fn random(weights: RandomWeights, device: &Device, dtype: DType) -> LoadSession<'static> {
+        LoadSession {
+            weights: Weights::Random(weights),
             device: device.clone(),
             dtype,
             state: RefCell::new(State::default()),
@@ -55,9 +78,12 @@ impl<'s> LoadSession<'s> {
         }
     }
 
-    /// The source being read.
-    pub fn source(&self) -> &TensorSource {
-        self.source
+    /// The file being read (`None` for random weights).
+    pub fn source(&self) -> Option<&TensorSource> {
+        match self.weights {
+            Weights::File(s) => Some(s),
+            Weights::Random(_) => None,
+        }
     }
 
     /// Compute dtype tensors are built in.
@@ -68,19 +94,20 @@ impl<'s> LoadSession<'s> {
     /// Ends the pass: `Ok` only if every tensor was found, well-shaped, finite and convertible,
     /// and every tensor in the file was taken.
     pub fn finish(self) -> Result<()> {
-        let source = self.source;
         let mut state = self.state.into_inner();
         if let Some(e) = state.io_error {
             return Err(e);
         }
-        let mut unexpected: Vec<String> = source
-            .keys()
-            .filter(|k| !state.taken.contains(*k))
-            .filter_map(|k| source.file_key(k).map(str::to_string))
-            .collect();
-        unexpected.extend(source.duplicates().iter().cloned());
-        unexpected.sort();
-        state.report.unexpected = unexpected;
+        if let Weights::File(source) = self.weights {
+            let mut unexpected: Vec<String> = source
+                .keys()
+                .filter(|k| !state.taken.contains(*k))
+                .filter_map(|k| source.file_key(k).map(str::to_string))
+                .collect();
+            unexpected.extend(source.duplicates().iter().cloned());
+            unexpected.sort();
+            state.report.unexpected = unexpected;
+        }
         if state.report.is_empty() {
             Ok(())
         } else {
@@ -102,7 +129,16 @@ impl<'s> LoadSession<'s> {
     ) -> Option<Tensor<D>> {
         let mut state = self.state.borrow_mut();
         state.taken.insert(key.to_string());
-        let Some(entry) = self.source.entry(key) else {
+        let source = match &self.weights {
+            Weights::File(s) => *s,
+            Weights::Random(w) => {
+                let n = shape.iter().product();
+                let data = TensorData::new(w.values(key, n), shape);
+                let tensor: Tensor<D> = Tensor::from_data(data, (&self.device, dtype));
+                return Some(Self::layout(tensor, transpose_2d));
+            }
+        };
+        let Some(entry) = source.entry(key) else {
             state.report.missing.push(key.to_string());
             return None;
         };
@@ -121,7 +157,7 @@ impl<'s> LoadSession<'s> {
                 .push((key.to_string(), format!("{:?}", entry.dtype)));
             return None;
         };
-        let bytes = match self.source.file().read(entry) {
+        let bytes = match source.file().read(entry) {
             Ok(b) => b,
             Err(e) => {
                 state.io_error.get_or_insert(e);
@@ -136,11 +172,17 @@ impl<'s> LoadSession<'s> {
             state.report.non_finite.push(key.to_string());
             return None;
         }
-        Some(if transpose_2d && D == 2 {
+        Some(Self::layout(tensor, transpose_2d))
+    }
+
+    /// The torch-layout `tensor` as the module stores it: a 2-D matrix transposed (a strided
+    /// view) when `transpose_2d`.
+    fn layout<const D: usize>(tensor: Tensor<D>, transpose_2d: bool) -> Tensor<D> {
+        if transpose_2d && D == 2 {
             tensor.swap_dims(0, 1)
         } else {
             tensor
-        })
+        }
     }
 
     fn tensor<const D: usize>(
@@ -197,13 +239,15 @@ impl<'a> VarBuilder<'a> {
 
     /// True when the checkpoint holds `name` under this path.
     pub fn contains(&self, name: &str) -> bool {
-        self.session.source.contains(&self.key(name))
+        self.session
+            .source()
+            .is_some_and(|s| s.contains(&self.key(name)))
     }
 
     /// Stored shape of `name` under this path.
     pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
         self.session
-            .source
+            .source()?
             .shape(&self.key(name))
             .map(<[usize]>::to_vec)
     }
@@ -211,7 +255,7 @@ impl<'a> VarBuilder<'a> {
     /// Marks `name` as known but unused (e.g. the lm_heads) without loading it.
     pub fn ignore(&self, name: &str) {
         let key = self.key(name);
-        if self.session.source.contains(&key) {
+        if self.session.source().is_some_and(|s| s.contains(&key)) {
             self.session.state.borrow_mut().taken.insert(key);
         }
     }

@@ -1,9 +1,12 @@
 //! Dtype mapping between safetensors and burn, and host-side conversion for small tensors
 //! (parity cases, rewriting checkpoints). Loading converts through burn itself.
 
+use burn::prelude::Device;
 use burn::tensor::DType;
 use half::{bf16, f16};
 use safetensors::tensor::Dtype;
+
+use crate::error::{ModelError, Result};
 
 /// True when the compute dtype is one the loader can produce.
 pub fn is_float_target(dtype: DType) -> bool {
@@ -88,5 +91,19 @@ mod tests {
             assert!((v - w).abs() <= v.abs() * 2f32.powi(-8), "{v} vs {w}");
         }
         assert_eq!(convert(bytes.clone(), Dtype::F32, DType::F32), bytes);
+    }
+}
+
+/// `Ok` when a model can compute in `dtype` on `device` (f32, bf16 or f16, supported there).
+///
+/// # Errors
+/// [`ModelError::Config`] naming the dtype.
+pub fn check_dtype(device: &Device, dtype: DType) -> Result<()> {
+    if is_float_target(dtype) && device.supports_dtype(dtype) {
+        Ok(())
+    } else {
+        Err(ModelError::Config(format!(
+            "compute dtype {dtype:?} is not available on this device"
+        )))
     }
 }

@@ -11,9 +11,11 @@ pub mod builder;
 pub mod convert;
 pub mod file;
 pub mod keys;
+pub mod random;
 pub mod source;
 
 pub use builder::{LoadSession, VarBuilder};
 pub use file::{RawTensor, SafetensorsFile, TensorEntry, write_safetensors};
 pub use keys::canonical_key;
+pub use random::RandomWeights;
 pub use source::TensorSource;

@@ -11,9 +11,9 @@ use super::head::PiHead;
 use super::infer::reconcile;
 use super::paths::{EXPERT, EXPERT_LM_HEAD, LANGUAGE, LM_HEAD, PROJECTOR, VISION, join};
 use crate::config::{ConfigOverride, LeRobotPiConfig, PiConfig, PiVariant};
-use crate::error::{ModelError, Result};
-use crate::loader::convert::{burn_dtype, is_float_target};
-use crate::loader::{LoadSession, TensorSource};
+use crate::error::Result;
+use crate::loader::convert::{burn_dtype, check_dtype, is_float_target};
+use crate::loader::{LoadSession, RandomWeights, TensorSource};
 use crate::nn::decoder::Decoder;
 use crate::nn::siglip::SiglipVisionTransformer;
 
@@ -112,6 +112,26 @@ impl PiModel {
         })
     }
 
+    /// `config`'s architecture with seeded random weights in `dtype` (no checkpoint): e.g.
+    /// [`PiConfig::pi0`] at full size for benchmarks. The same `weights` give the same model
+    /// on every device.
+    ///
+    /// # Errors
+    /// An inconsistent config; a dtype the device cannot compute in.
+    pub fn random(
+        config: PiConfig,
+        weights: RandomWeights,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
+        config.validate()?;
+        check_dtype(device, dtype)?;
+        let session = LoadSession::random(weights, device, dtype);
+        let model = Self::build(&session, config, device, &mut Vec::new())?;
+        session.finish()?;
+        Ok(model)
+    }
+
     fn choose_dtype(
         source: &TensorSource,
         device: &Device,
@@ -119,11 +139,7 @@ impl PiModel {
         notes: &mut Vec<String>,
     ) -> Result<DType> {
         if let Some(d) = options.dtype {
-            if !is_float_target(d) || !device.supports_dtype(d) {
-                return Err(ModelError::Config(format!(
-                    "compute dtype {d:?} is not available on this device"
-                )));
-            }
+            check_dtype(device, d)?;
             return Ok(d);
         }
         let probe = join(LANGUAGE, "layers.0.self_attn.o_proj.weight");

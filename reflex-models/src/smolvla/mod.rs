@@ -79,4 +79,4 @@ mod api_tests;
 #[cfg(test)]
 mod load_tests;
 #[cfg(test)]
-mod test_util;
+pub(crate) mod test_util;

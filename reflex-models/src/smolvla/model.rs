@@ -9,9 +9,9 @@ use reflex_cache::RopeTable;
 use super::paths::{CONNECTOR, EXPERT, LM_HEAD, TEXT, VISION};
 use super::vision::SmolVlmConnector;
 use crate::config::{ExpertLayerKind, SmolVlaArch, SmolVlaConfig};
-use crate::error::{ModelError, Result};
-use crate::loader::convert::{burn_dtype, is_float_target};
-use crate::loader::{LoadSession, TensorSource, VarBuilder};
+use crate::error::Result;
+use crate::loader::convert::{burn_dtype, check_dtype, is_float_target};
+use crate::loader::{LoadSession, RandomWeights, TensorSource, VarBuilder};
 use crate::nn::decoder::{Decoder, DecoderLayer, DecoderNorm};
 use crate::nn::siglip::SiglipVisionTransformer;
 use crate::pi0::{LoadOptions, Pi0Head, PiHead};
@@ -75,7 +75,7 @@ impl SmolVlaModel {
     /// `config.json`). The config is authoritative: every tensor must have the shape it implies.
     ///
     /// # Errors
-    /// [`ModelError::Mismatch`] listing every missing, unexpected, misshaped, non-finite or
+    /// [`crate::ModelError::Mismatch`] listing every missing, unexpected, misshaped, non-finite or
     /// unconvertible tensor at once; config errors; I/O and corrupt-file errors.
     pub fn load(
         config: SmolVlaConfig,
@@ -91,6 +91,26 @@ impl SmolVlaModel {
         let model = Self::build(&session, config, arch, device, &mut notes)?;
         session.finish()?;
         Ok(LoadedSmolVla { model, notes })
+    }
+
+    /// `config`'s architecture with seeded random weights in `dtype` (no checkpoint): e.g.
+    /// [`SmolVlaConfig::smolvla_base`] at full size for benchmarks. The same `weights` give the
+    /// same model on every device.
+    ///
+    /// # Errors
+    /// An inconsistent config; a dtype the device cannot compute in.
+    pub fn random(
+        config: SmolVlaConfig,
+        weights: RandomWeights,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
+        let arch = config.arch()?;
+        check_dtype(device, dtype)?;
+        let session = LoadSession::random(weights, device, dtype);
+        let model = Self::build(&session, config, arch, device, &mut Vec::new())?;
+        session.finish()?;
+        Ok(model)
     }
 
     fn build(
@@ -225,11 +245,7 @@ fn choose_dtype(
     notes: &mut Vec<String>,
 ) -> Result<DType> {
     if let Some(d) = options.dtype {
-        if !is_float_target(d) || !device.supports_dtype(d) {
-            return Err(ModelError::Config(format!(
-                "compute dtype {d:?} is not available on this device"
-            )));
-        }
+        check_dtype(device, d)?;
         return Ok(d);
     }
     let stored = source

@@ -48,6 +48,11 @@ pub struct StreamConfig {
     pub history: HistoryPolicy,
     /// Euler steps per chunk; `None`: the model's configured number.
     pub steps: Option<usize>,
+    /// Wait for the device at the end of every timed stage (`observe`'s encode; `act`'s
+    /// prefill, merge, per-chunk work and Euler loop), so [`crate::streaming::ActTiming`] and
+    /// `Observed::time` hold device time, not only the time to launch the work: GPU backends
+    /// run asynchronously. Off by default (the CPU backends finish each op before returning).
+    pub timed_stages: bool,
 }
 
 impl StreamConfig {
@@ -60,6 +65,7 @@ impl StreamConfig {
             strategy: Strategy::Reflex,
             history: HistoryPolicy::FrameLocal,
             steps: None,
+            timed_stages: false,
         }
     }
 
@@ -81,6 +87,12 @@ impl StreamConfig {
     /// With another history policy.
     pub fn with_history(mut self, history: HistoryPolicy) -> Self {
         self.history = history;
+        self
+    }
+
+    /// With [`StreamConfig::timed_stages`] set.
+    pub fn with_timed_stages(mut self, timed: bool) -> Self {
+        self.timed_stages = timed;
         self
     }
 

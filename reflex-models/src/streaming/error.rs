@@ -11,6 +11,9 @@ pub enum StreamError {
     /// noise, a token outside the vocabulary, …).
     #[error("model: {0}")]
     Model(ModelError),
+    /// The device failed to execute queued work (seen when waiting for it).
+    #[error("device: {0}")]
+    Device(#[from] burn::tensor::ExecutionError),
     /// The cache rejected an operation or a layout.
     #[error("cache: {0}")]
     Cache(#[from] CacheError),

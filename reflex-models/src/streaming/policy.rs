@@ -337,6 +337,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             )?;
             // Drop the views of older ring slots before the push writes the ring in place.
             drop(older);
+            self.settle()?;
             Some(e)
         } else {
             None
@@ -441,6 +442,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         let fresh = match fresh {
             Some((prefix, frames)) => {
                 let encoded = encode_window(model, &prefix, history, &frames)?;
+                self.settle()?;
                 Some((encoded, frames))
             }
             None => None,
@@ -472,9 +474,11 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             let context = merged_rows(&st.cache, &merged, 0)?;
             (merged, frames, drift, context)
         };
+        let settled = self.settle();
         let merge = t.elapsed();
 
-        let result = self.denoise(model, state, x, strategy, &merged, context);
+        let result =
+            settled.and_then(|()| self.denoise(model, state, x, strategy, &merged, context));
         // split_caches: the merged buffer is free again, the ring stays the source of truth.
         let mut st = lock(&self.state);
         st.cache.split();
@@ -527,6 +531,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             &expert_mask(&self.layout, merged, model, head)?,
             model.device(),
         );
+        self.settle()?;
         let prepare = t.elapsed();
 
         let t = Instant::now();
@@ -545,7 +550,16 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             let v = model.step(&x, t, &chunk, first, &mut attend)?;
             x = x + v.mul_scalar(dt);
         }
+        self.settle()?;
         Ok((x, prepare, t.elapsed()))
+    }
+
+    /// Waits for the device when stages are timed ([`StreamConfig::timed_stages`]).
+    fn settle(&self) -> Result<(), StreamError> {
+        if self.config.timed_stages {
+            self.model.device().sync()?;
+        }
+        Ok(())
     }
 }
 
