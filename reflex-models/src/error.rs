@@ -161,6 +161,9 @@ pub enum ModelError {
     /// A norm rejected its input.
     #[error("norm: {0}")]
     Norm(#[from] reflex_norm::NormError),
+    /// A fused kernel (or its reference) rejected its inputs.
+    #[error("kernel: {0}")]
+    Kernel(#[from] reflex_kernels::KernelError),
     /// The streaming cache rejected an operation (raised inside a denoising step that attends
     /// over the cache's merged buffer).
     #[error("cache: {0}")]

@@ -91,7 +91,8 @@ impl DecoderNorm {
         }
     }
 
-    /// Normalises `x`; an adaptive norm needs `cond` and returns its gate.
+    /// Normalises `x` through reflex-kernels (FlashNorm / FusedAdaLN on CUDA, the norm crate's
+    /// ops elsewhere); an adaptive norm needs `cond` and returns its gate.
     ///
     /// # Shapes
     /// - `x`: `[T, d]`
@@ -103,9 +104,19 @@ impl DecoderNorm {
         cond: Option<&Tensor<2>>,
     ) -> crate::Result<(Tensor<2>, Option<Tensor<2>>)> {
         match (self, cond) {
-            (Self::Rms(n), _) => Ok((n.try_forward(x)?, None)),
+            (Self::Rms(n), _) => Ok((
+                reflex_kernels::rms_norm(x, n.weight.val(), n.epsilon, n.unit_offset)?,
+                None,
+            )),
             (Self::Adaptive(n), Some(c)) => {
-                let (y, g) = n.try_forward(x, c.clone())?;
+                let bias = n.dense.bias.as_ref().map(|b| b.val());
+                let (y, g) = reflex_kernels::fused_adaptive_norm(
+                    x,
+                    c.clone(),
+                    n.dense.weight.val(),
+                    bias,
+                    n.epsilon,
+                )?;
                 Ok((y, Some(g)))
             }
             (Self::Adaptive(_), None) => Err(crate::ModelError::Config(
