@@ -62,7 +62,8 @@ pub struct CheckpointDir {
 }
 
 impl CheckpointDir {
-    /// Opens `dir`: it must hold `config.json` (with a known `type`) and `model.safetensors`.
+    /// Opens `dir`: it must hold `config.json` (LeRobot's with a known `type`, or openpi's
+    /// export, whose model the tensors name) and `model.safetensors`.
     ///
     /// # Errors
     /// [`CliError::Checkpoint`] for a missing file, unparsable config or unknown model type.
@@ -79,18 +80,29 @@ impl CheckpointDir {
             .map_err(|e| bad(format!("cannot read config.json: {e}")))?;
         let config: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| bad(format!("config.json is not valid JSON: {e}")))?;
-        let t = config
-            .get("type")
-            .and_then(|t| t.as_str())
-            .ok_or_else(|| bad("config.json has no \"type\" (pi0, pi05 or smolvla)".into()))?;
-        let kind = ModelKind::from_type(t).ok_or_else(|| {
-            bad(format!(
-                "model type {t:?} is not supported (pi0, pi05, smolvla)"
-            ))
-        })?;
-        if !dir.join("model.safetensors").is_file() {
+        let weights = dir.join("model.safetensors");
+        if !weights.is_file() {
             return Err(bad("model.safetensors is missing".into()));
         }
+        let kind = if reflex_models::config::OpenpiConfig::is_openpi(&text) {
+            // openpi's export names no model type: PI0.5 is the one with a time MLP.
+            let source = reflex_models::loader::TensorSource::open(&weights)
+                .map_err(|e| load_error(dir, e))?;
+            if source.contains("time_mlp_in.weight") {
+                ModelKind::Pi05
+            } else {
+                ModelKind::Pi0
+            }
+        } else {
+            let t = config.get("type").and_then(|t| t.as_str()).ok_or_else(|| {
+                bad("config.json has no \"type\" (pi0, pi05 or smolvla) and is not an openpi export".into())
+            })?;
+            ModelKind::from_type(t).ok_or_else(|| {
+                bad(format!(
+                    "model type {t:?} is not supported (pi0, pi05, smolvla)"
+                ))
+            })?
+        };
         Ok(Self {
             dir: dir.to_path_buf(),
             config,

@@ -2,7 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
-use crate::commands::{bench, convert, infer, inspect, parity, run};
+use crate::commands::{bench, convert, infer, inspect, parity, run, selftest};
 
 /// Reflex: real-time streaming inference of flow-matching VLA policies (Pi0, Pi0.5, SmolVLA).
 ///
@@ -43,4 +43,7 @@ pub enum Command {
     /// Reproduce the paper's latency and responsiveness tables on the chosen device.
     #[command(after_help = crate::error::EXIT_CODES_HELP)]
     Bench(bench::BenchArgs),
+    /// Check a device against the CPU f32 oracle on seeded random-weight models.
+    #[command(after_help = crate::error::EXIT_CODES_HELP)]
+    Selftest(selftest::SelftestArgs),
 }

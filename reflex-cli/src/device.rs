@@ -4,7 +4,7 @@ use burn::prelude::*;
 use burn::tensor::DType;
 use clap::ValueEnum;
 
-use crate::error::{CliError, Result};
+use crate::error::Result;
 
 /// Where a model runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Default)]
@@ -22,7 +22,7 @@ impl DeviceArg {
     /// The burn device.
     ///
     /// # Errors
-    /// [`CliError::NoCuda`] for `cuda` in a build without the `cuda` feature, and a bad-input
+    /// [`crate::CliError::NoCuda`] for `cuda` in a build without the `cuda` feature, and a bad-input
     /// error for a CPU backend left out of the build.
     pub fn device(self) -> Result<Device> {
         match self {
@@ -54,7 +54,7 @@ fn cpu() -> Result<Device> {
 
 #[cfg(not(feature = "flex"))]
 fn cpu() -> Result<Device> {
-    Err(CliError::bad(
+    Err(crate::CliError::bad(
         "--device cpu",
         "built without the flex backend",
     ))
@@ -68,7 +68,7 @@ fn ndarray() -> Result<Device> {
 
 #[cfg(not(feature = "ndarray"))]
 fn ndarray() -> Result<Device> {
-    Err(CliError::bad(
+    Err(crate::CliError::bad(
         "--device ndarray",
         "built without the ndarray backend",
     ))
@@ -81,7 +81,7 @@ fn cuda() -> Result<Device> {
 
 #[cfg(not(feature = "cuda"))]
 fn cuda() -> Result<Device> {
-    Err(CliError::NoCuda)
+    Err(crate::CliError::NoCuda)
 }
 
 /// A storage / compute dtype.

@@ -12,6 +12,7 @@
 //! | `reflex parity <case-dir>` | [`commands::parity`] | a reference case's per-output max abs / rel error |
 //! | `reflex run` | [`commands::run`] | the 50 Hz streaming control loop on a shipped tiny checkpoint, with a summary |
 //! | `reflex bench` | [`commands::bench`] | the paper's latency / responsiveness tables, markdown + JSON + SVG |
+//! | `reflex selftest` | [`commands::selftest`] | a device against the CPU f32 oracle on seeded random-weight models |
 //!
 //! Exit codes ([`Exit`]): 0 success, 1 runtime failure (a check failed), 2 usage or bad input,
 //! 3 checkpoint problem. Errors are [`CliError`] values rendered as one `error: …` paragraph

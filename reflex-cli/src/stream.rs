@@ -4,17 +4,35 @@
 use std::sync::Arc;
 
 use burn::prelude::*;
-use reflex_models::Noise;
+use burn::tensor::DType;
+use reflex_models::config::SmolVlaConfig;
 use reflex_models::pi0::FrameInputs;
-use reflex_models::streaming::{Frame, Strategy, StreamConfig, StreamingModel, StreamingPolicy};
+use reflex_models::streaming::{
+    ActTiming, Frame, Strategy, StreamConfig, StreamingModel, StreamingPolicy,
+};
+use reflex_models::{Noise, PiConfig, PiModel, RandomWeights, SmolVlaModel};
 use reflex_sched::Percentiles;
 use serde::Serialize;
 
 use crate::checkpoint::{AnyModel, PRESET_CAVEAT, Source};
 use crate::device::{DeviceArg, DtypeArg, dtype_name};
-use crate::error::Result;
+use crate::error::{CliError, Result};
 use crate::sched::SyntheticCamera;
 use crate::tensors::{host, state_tensor};
+
+/// The architectures `--random` builds: full size (DESIGN.md §7) and tiny.
+pub(crate) const RANDOM_ARCHS: [&str; 6] = [
+    "pi0",
+    "pi05",
+    "smolvla",
+    "tiny-pi0",
+    "tiny-pi05",
+    "tiny-smolvla",
+];
+
+/// What every number computed with `--random` means.
+const RANDOM_CAVEAT: &str =
+    "random weights: latency and memory are the architecture's, the actions mean nothing";
 
 /// Which model ran where, in which window geometry: the head of `run`'s and `bench`'s
 /// reports (flattened into their JSON).
@@ -78,6 +96,57 @@ impl Setup {
         Ok((setup, loaded.model))
     }
 
+    /// A model of the architecture `name` ([`RANDOM_ARCHS`]) with random weights from `seed`
+    /// on `device`, in `dtype` (default f32), fed 2 cameras (DESIGN.md §7's workload).
+    ///
+    /// # Errors
+    /// An unknown name or a dtype the device lacks (bad input, 2).
+    pub(crate) fn random(
+        name: &str,
+        seed: u64,
+        device: &Device,
+        dtype: Option<DtypeArg>,
+    ) -> Result<(Self, AnyModel)> {
+        let dtype = dtype.map_or(DType::F32, DtypeArg::burn);
+        let weights = RandomWeights::new(seed);
+        let pi = |c: PiConfig| PiModel::random(c, weights, device, dtype).map(AnyModel::Pi);
+        let smol = |c: SmolVlaConfig| {
+            SmolVlaModel::random(c, weights, device, dtype).map(AnyModel::SmolVla)
+        };
+        let model = match name {
+            "pi0" => pi(PiConfig::pi0()),
+            "pi05" => pi(PiConfig::pi05()),
+            "smolvla" => smol(SmolVlaConfig::smolvla_base()),
+            "tiny-pi0" => pi(PiConfig::tiny_pi0()),
+            "tiny-pi05" => pi(PiConfig::tiny_pi05()),
+            "tiny-smolvla" => smol(SmolVlaConfig::tiny()),
+            other => {
+                return Err(CliError::bad(
+                    "--random",
+                    format!(
+                        "unknown architecture {other:?} (known: {})",
+                        RANDOM_ARCHS.join(", ")
+                    ),
+                ));
+            }
+        }
+        .map_err(|e| CliError::bad("--random / --dtype", e.to_string()))?;
+        let geometry = model.geometry();
+        let kind = model.kind();
+        let setup = Setup {
+            label: format!("random {name} (seed {seed})"),
+            caveat: Some(RANDOM_CAVEAT.to_string()),
+            action_dim: geometry.max_action_dim,
+            padded_action_dim: geometry.max_action_dim,
+            takes_state: kind.takes_state(),
+            kind: kind.name(),
+            cameras: 2,
+            size: geometry.image_size,
+            vocab: geometry.vocab_size,
+        };
+        Ok((setup, model))
+    }
+
     /// The report head of a run of `model` on `device` with a window of `window` frames of
     /// `frame_tokens` tokens.
     pub(crate) fn workload<M: StreamingModel>(
@@ -124,6 +193,7 @@ pub(crate) struct Lockstep<M: StreamingModel> {
     /// The policies, in the order of the strategies given.
     pub policies: Vec<StreamingPolicy<M>>,
     act_ms: Vec<Vec<f64>>,
+    act_stages: Vec<Vec<ActTiming>>,
     observe_ms: Vec<Vec<f64>>,
     sq_diff: Vec<f64>,
     max_abs_diff: Vec<f64>,
@@ -133,7 +203,8 @@ pub(crate) struct Lockstep<M: StreamingModel> {
 }
 
 impl<M: StreamingModel + 'static> Lockstep<M> {
-    /// One policy per strategy over `model`, all with `config`.
+    /// One policy per strategy over `model`, all with `config`, stages timed on the device
+    /// ([`StreamConfig::timed_stages`]: GPU work is waited for, so the latencies are real).
     pub(crate) fn new(
         model: &Arc<M>,
         config: StreamConfig,
@@ -141,12 +212,16 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
     ) -> Result<Self> {
         let policies = strategies
             .iter()
-            .map(|&st| StreamingPolicy::new(Arc::clone(model), config.with_strategy(st)))
+            .map(|&st| {
+                let c = config.with_strategy(st).with_timed_stages(true);
+                StreamingPolicy::new(Arc::clone(model), c)
+            })
             .collect::<std::result::Result<Vec<_>, _>>()?;
         let n = policies.len();
         Ok(Self {
             policies,
             act_ms: vec![Vec::new(); n],
+            act_stages: vec![Vec::new(); n],
             observe_ms: vec![Vec::new(); n],
             sq_diff: vec![0.0; n],
             max_abs_diff: vec![0.0; n],
@@ -173,6 +248,7 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
             if measured {
                 self.observe_ms[i].push(observed.time.as_secs_f64() * 1e3);
                 self.act_ms[i].push(chunk.timing.total.as_secs_f64() * 1e3);
+                self.act_stages[i].push(chunk.timing);
             }
             let actions = host(chunk.actions)?;
             let Some(reference) = &oracle else {
@@ -190,6 +266,11 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
         self.values += oracle.map_or(0, |o| o.len());
         self.steps += 1;
         Ok(())
+    }
+
+    /// The mean stage split of policy `i`'s measured `act` calls.
+    pub(crate) fn act_stages(&self, i: usize) -> ActTiming {
+        ActTiming::mean(&self.act_stages[i])
     }
 
     /// Measured `act` latencies of policy `i`, ms.

@@ -66,6 +66,55 @@ fn a_small_bench_produces_every_table_json_and_svg() {
 }
 
 #[test]
+fn random_weights_need_no_checkpoint_and_stay_exact() {
+    let tmp = tempfile::tempdir().unwrap();
+    for arch in ["tiny-pi05", "tiny-smolvla"] {
+        let json = tmp.path().join(format!("{arch}.json"));
+        let r = reflex(&[
+            "bench".as_ref(),
+            "--random".as_ref(),
+            arch.as_ref(),
+            "--weights-seed".as_ref(),
+            "7".as_ref(),
+            "--chunks".as_ref(),
+            "2".as_ref(),
+            "--warmup".as_ref(),
+            "1".as_ref(),
+            "--window".as_ref(),
+            "2".as_ref(),
+            "--windows".as_ref(),
+            "1".as_ref(),
+            "--sweep-chunks".as_ref(),
+            "1".as_ref(),
+            "--chunk-sizes".as_ref(),
+            "5".as_ref(),
+            "--sim-seconds".as_ref(),
+            "1".as_ref(),
+            "--json".as_ref(),
+            json.as_os_str(),
+        ]);
+        assert_eq!(r.exit, Exit::Ok, "{arch}: {}", r.all());
+        let j: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(j["checkpoint"], format!("random {arch} (seed 7)"));
+        assert!(j["caveat"].as_str().unwrap().contains("random weights"));
+        let rows = j["inference"].as_array().unwrap();
+        let reflex_row = rows.iter().find(|r| r["strategy"] == "Reflex").unwrap();
+        assert_eq!(reflex_row["mse_vs_oracle"], 0.0, "{arch}");
+        assert_eq!(reflex_row["act_ms"]["count"], 2);
+    }
+    for bad in [
+        vec!["bench", "--random", "gemma"],
+        vec!["bench", "--random", "pi0", "--preset", "tiny-pi0"],
+        vec!["bench", "--weights-seed", "3"],
+    ] {
+        let r = reflex(&bad);
+        assert_eq!(r.exit, Exit::Usage, "{bad:?}: {}", r.all());
+        assert!(r.out.is_empty(), "{bad:?}");
+    }
+}
+
+#[test]
 fn bad_bench_flags_are_refused_before_any_work() {
     let tmp = tempfile::tempdir().unwrap();
     let png = tmp.path().join("plot.png");

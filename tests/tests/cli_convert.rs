@@ -242,3 +242,40 @@ fn a_nan_in_the_weights_is_caught_after_bf16_conversion_too() {
         );
     }
 }
+
+#[test]
+fn an_openpi_export_directory_converts_and_gives_the_lerobot_actions() {
+    let tmp = tempfile::tempdir().unwrap();
+    for model in ["pi0", "pi05"] {
+        let lerobot = lerobot_checkpoint(model, &tmp.path().join(format!("{model}-lerobot")));
+        // openpi's export: keys without the leading `model.`, and the five config fields its
+        // convert script writes (plus the sizes the tiny tensors cannot tell, as `arch`).
+        let openpi = tmp.path().join(format!("{model}-openpi"));
+        std::fs::create_dir_all(&openpi).unwrap();
+        let renamed = tensors(&lerobot)
+            .into_iter()
+            .map(|(k, t)| (k.strip_prefix("model.").unwrap_or(&k).to_string(), t))
+            .collect();
+        write_tensors(&openpi, &renamed);
+        let lerobot_config: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(lerobot.join("config.json")).unwrap())
+                .unwrap();
+        let config = serde_json::json!({
+            "action_dim": lerobot_config["max_action_dim"],
+            "action_horizon": lerobot_config["chunk_size"],
+            "paligemma_variant": "gemma_2b",
+            "action_expert_variant": "gemma_300m",
+            "precision": "float32",
+            "arch": lerobot_config["arch"],
+        });
+        std::fs::write(openpi.join("config.json"), config.to_string()).unwrap();
+        let ck = CheckpointDir::open(&openpi).unwrap();
+        assert_eq!(ck.kind.name(), model, "the tensors name the model");
+        let dst = tmp.path().join(format!("{model}-from-openpi"));
+        let r = convert(&openpi, &dst, &["--json"]);
+        assert_eq!(r.exit, Exit::Ok, "{model}: {}", r.all());
+        assert_eq!(r.json()["model"], model);
+        assert_eq!(actions(&dst), actions(&lerobot), "{model}");
+        assert_eq!(actions(&openpi), actions(&lerobot), "{model}");
+    }
+}

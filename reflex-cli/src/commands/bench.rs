@@ -18,7 +18,9 @@ use std::sync::Arc;
 
 use clap::Args;
 use reflex_models::Noise;
-use reflex_models::streaming::{Frame, Strategy, StreamConfig, StreamingModel, StreamingPolicy};
+use reflex_models::streaming::{
+    ActTiming, Frame, Strategy, StreamConfig, StreamingModel, StreamingPolicy,
+};
 use reflex_sched::{
     LatencyCase, LatencyDist, Metrics, Mode, Percentiles, ResponsivenessConfig, run_responsiveness,
 };
@@ -42,6 +44,13 @@ pub struct BenchArgs {
     /// A checkpoint shipped in the binary (tiny-pi0, tiny-pi05, tiny-smolvla).
     #[arg(long, conflicts_with = "checkpoint")]
     pub preset: Option<String>,
+    /// No checkpoint: this architecture with seeded random weights, at full size (pi0, pi05,
+    /// smolvla: DESIGN.md §7, 2 cameras) or tiny (tiny-pi0, tiny-pi05, tiny-smolvla).
+    #[arg(long, value_name = "ARCH", conflicts_with_all = ["checkpoint", "preset"])]
+    pub random: Option<String>,
+    /// Seed of `--random`'s weights.
+    #[arg(long, default_value_t = 0, requires = "random")]
+    pub weights_seed: u64,
     /// Where to run.
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     pub device: DeviceArg,
@@ -95,6 +104,8 @@ pub struct InferenceRow {
     pub act_ms: Option<Percentiles>,
     /// `observe` latency, ms.
     pub observe_ms: Option<Percentiles>,
+    /// Where `act`'s time goes (means over the measured chunks).
+    pub act_stages_ms: StageMs,
     /// VLM frame encodes per chunk.
     pub encodes_per_chunk: f64,
     /// The policy's persistent buffers (ring, pinned prefix, merged buffer, raw frames).
@@ -103,6 +114,31 @@ pub struct InferenceRow {
     pub mse_vs_oracle: f64,
     /// Largest |difference| against Standard's.
     pub max_abs_vs_oracle: f64,
+}
+
+/// The mean split of an `act` call, ms (each stage waited for on the device).
+#[derive(Debug, Clone, Serialize)]
+pub struct StageMs {
+    /// Frame encodes inside `act` (Standard's window re-encode).
+    pub prefill: f64,
+    /// The merge of pinned prefix and window into the merged buffer.
+    pub merge: f64,
+    /// Per-chunk timestep-independent work.
+    pub prepare: f64,
+    /// The Euler loop.
+    pub denoise: f64,
+}
+
+impl From<ActTiming> for StageMs {
+    fn from(t: ActTiming) -> Self {
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        Self {
+            prefill: ms(t.prefill),
+            merge: ms(t.merge),
+            prepare: ms(t.prepare),
+            denoise: ms(t.denoise),
+        }
+    }
 }
 
 /// One point of the window sweep.
@@ -185,13 +221,18 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
         check_svg_path(p)?;
     }
     let device = args.device.device()?;
-    let source = Source::resolve(
-        args.checkpoint.as_deref(),
-        args.preset.as_deref(),
-        Some("tiny-pi0"),
-    )?;
-    io.note(format!("reflex bench: {}", source.label()));
-    let (setup, model) = Setup::load(&source, &device, args.dtype)?;
+    let (setup, model) = match &args.random {
+        Some(name) => Setup::random(name, args.weights_seed, &device, args.dtype)?,
+        None => {
+            let source = Source::resolve(
+                args.checkpoint.as_deref(),
+                args.preset.as_deref(),
+                Some("tiny-pi0"),
+            )?;
+            Setup::load(&source, &device, args.dtype)?
+        }
+    };
+    io.note(format!("reflex bench: {}", setup.label));
     let report = match model {
         AnyModel::Pi(m) => go(Arc::new(m), &setup, args, io)?,
         AnyModel::SmolVla(m) => go(Arc::new(m), &setup, args, io)?,
@@ -251,6 +292,7 @@ fn go<M: StreamingModel + 'static>(
             strategy: p.strategy(),
             act_ms: lock.act_percentiles(i),
             observe_ms: lock.observe_percentiles(i),
+            act_stages_ms: lock.act_stages(i).into(),
             encodes_per_chunk: lock.encodes_per_chunk(i),
             cache_bytes: p.memory_report().total_bytes,
             mse_vs_oracle: lock.mse(i),
@@ -293,7 +335,8 @@ fn go<M: StreamingModel + 'static>(
             .into_iter()
             .enumerate()
         {
-            let p = StreamingPolicy::new(Arc::clone(&model), cfg.with_strategy(st))?;
+            let c = cfg.with_strategy(st).with_timed_stages(true);
+            let p = StreamingPolicy::new(Arc::clone(&model), c)?;
             // Fill the window first so every measured chunk sees N frames.
             let warm = n + 2;
             for k in 0..warm + args.sweep_chunks {
@@ -389,15 +432,20 @@ pub fn markdown(r: &BenchReport) -> String {
     );
     let _ = writeln!(
         t,
-        "| strategy | act p50 / p95 (ms) | observe p50 / p95 (ms) | frame encodes / chunk | cache memory | MSE vs oracle | max abs vs oracle |"
+        "| strategy | act p50 / p95 (ms) | act split: prefill / merge / prepare / denoise (mean ms) | observe p50 / p95 (ms) | frame encodes / chunk | cache memory | MSE vs oracle | max abs vs oracle |"
     );
-    let _ = writeln!(t, "|---|---|---|---|---|---|---|");
+    let _ = writeln!(t, "|---|---|---|---|---|---|---|---|");
     for row in &r.inference {
+        let st = &row.act_stages_ms;
         let _ = writeln!(
             t,
-            "| {:?} | {} | {} | {:.2} | {} | {:.3e} | {:.3e} |",
+            "| {:?} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {} | {:.2} | {} | {:.3e} | {:.3e} |",
             row.strategy,
             p50_p95(&row.act_ms),
+            st.prefill,
+            st.merge,
+            st.prepare,
+            st.denoise,
             p50_p95(&row.observe_ms),
             row.encodes_per_chunk,
             human_bytes(row.cache_bytes as u64),

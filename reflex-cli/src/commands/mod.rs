@@ -6,6 +6,7 @@ pub mod infer;
 pub mod inspect;
 pub mod parity;
 pub mod run;
+pub mod selftest;
 
 use crate::cli::Command;
 use crate::{Io, Result};
@@ -22,5 +23,6 @@ pub fn dispatch(command: Command, io: &mut Io<'_>) -> Result<()> {
         Command::Parity(a) => parity::run(&a, io),
         Command::Run(a) => run::run(&a, io),
         Command::Bench(a) => bench::run(&a, io),
+        Command::Selftest(a) => selftest::run(&a, io),
     }
 }

@@ -186,11 +186,16 @@ impl OpenpiConfig {
             .is_ok_and(|v| v.get("type").is_none() && v.get("action_horizon").is_some())
     }
 
-    /// The same model as a LeRobot config of type `pi0` (the tensors overrule the variant).
+    /// The same model as a LeRobot config: type `pi05` when an `arch` section gives the
+    /// expert adaptive norms, else `pi0` (the tensors overrule the variant when loading).
     pub fn into_lerobot(self) -> LeRobotPiConfig {
         let d = self.action_dim;
+        let pi05 = self
+            .arch
+            .as_ref()
+            .is_some_and(|a| a.expert_gemma.use_adarms);
         LeRobotPiConfig {
-            kind: "pi0".into(),
+            kind: if pi05 { "pi05" } else { "pi0" }.into(),
             input_features: Vec::new(),
             output_features: Vec::new(),
             paligemma_variant: self.paligemma_variant,

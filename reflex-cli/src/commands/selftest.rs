@@ -1,0 +1,205 @@
+//! `reflex selftest`: the same seeded random-weight model on `--device` and on the CPU f32
+//! oracle (flex), fed the same frames, state and noise. Per architecture and device dtype it
+//! compares one `sample_actions` chunk with the oracle's, and a Reflex stream (window N = 2,
+//! frames pushed past the window so the ring wraps) with a Standard stream on the device.
+//! Errors are relative to the oracle's largest |action|; exit 1 over the stated tolerance.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use clap::Args;
+use reflex_models::Noise;
+use reflex_models::streaming::{Strategy, StreamConfig, StreamingModel};
+use serde::Serialize;
+
+use crate::checkpoint::AnyModel;
+use crate::device::{DeviceArg, DtypeArg, dtype_name};
+use crate::error::{CliError, Result};
+use crate::sched::synthetic_prompt;
+use crate::stream::{Lockstep, Setup};
+use crate::{Io, emit, to_json};
+
+/// `reflex selftest`.
+#[derive(Debug, Args)]
+pub struct SelftestArgs {
+    /// The device under test (the oracle is always the CPU in f32).
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cuda)]
+    pub device: DeviceArg,
+    /// Architectures (`bench --random` names; `pi0` is the full-size one).
+    #[arg(long, value_delimiter = ',', default_values_t = ["tiny-pi0".to_string(), "tiny-pi05".to_string(), "tiny-smolvla".to_string()])]
+    pub archs: Vec<String>,
+    /// Compute dtypes on the device.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [DtypeArg::F32, DtypeArg::Bf16])]
+    pub dtypes: Vec<DtypeArg>,
+    /// Relative tolerance in f32 (GPU matmuls may run on TF32).
+    #[arg(long, default_value_t = 5e-3)]
+    pub tol_f32: f64,
+    /// Relative tolerance in bf16 (8-bit mantissa through every layer and 10 flow steps).
+    #[arg(long, default_value_t = 0.1)]
+    pub tol_bf16: f64,
+    /// Prompt tokens per frame.
+    #[arg(long, default_value_t = 8)]
+    pub text_tokens: usize,
+    /// Seed of the weights, frames and noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also write the rows as JSON to this file.
+    #[arg(long, value_name = "PATH")]
+    pub json: Option<std::path::PathBuf>,
+}
+
+/// One checked (architecture, dtype).
+#[derive(Debug, Clone, Serialize)]
+pub struct SelftestRow {
+    /// The architecture.
+    pub arch: String,
+    /// The device's compute dtype.
+    pub dtype: String,
+    /// max |device − oracle| of one `sample_actions` chunk.
+    pub chunk_max_abs: f64,
+    /// `chunk_max_abs` / max |oracle|.
+    pub chunk_rel: f64,
+    /// max |Reflex − Standard| over the streamed chunks, both on the device, / max |oracle|.
+    pub stream_rel: f64,
+    /// The tolerance both relative errors are held to.
+    pub tolerance: f64,
+    /// Both within tolerance (and finite).
+    pub pass: bool,
+    /// Seconds the device side took (build, chunk, stream).
+    pub device_s: f64,
+}
+
+/// Runs the command.
+///
+/// # Errors
+/// Bad flags (2), a device the build lacks (2), a failed check (1).
+pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
+    if args.archs.is_empty() || args.dtypes.is_empty() {
+        return Err(CliError::bad("--archs / --dtypes", "name at least one"));
+    }
+    let device = args.device.device()?;
+    let cpu = DeviceArg::Cpu.device()?;
+    let mut rows = Vec::new();
+    for arch in &args.archs {
+        io.note(format!("selftest: {arch} on the CPU oracle (f32)"));
+        let (setup, oracle) = Setup::random(arch, args.seed, &cpu, Some(DtypeArg::F32))?;
+        let tokens = synthetic_prompt(args.text_tokens, setup.vocab);
+        let frame = |dev| setup.camera().frame(0.0, &tokens, dev);
+        let state: Vec<f32> = match &oracle {
+            AnyModel::Pi(m) => setup.state(m, 0),
+            AnyModel::SmolVla(m) => setup.state(m, 0),
+        }
+        .map(crate::tensors::host)
+        .transpose()?
+        .unwrap_or_default();
+        let want = oracle.sample(&frame(&cpu), &state, args.seed)?;
+        let scale = want.iter().fold(0f64, |m, x| m.max(f64::from(x.abs())));
+        drop(oracle);
+        for &dtype in &args.dtypes {
+            io.note(format!(
+                "selftest: {arch} on {} ({})",
+                args.device.name(),
+                dtype.name()
+            ));
+            let t0 = Instant::now();
+            let (_, model) = Setup::random(arch, args.seed, &device, Some(dtype))?;
+            let got = model.sample(&frame(&device), &state, args.seed)?;
+            let chunk_max_abs = got
+                .iter()
+                .zip(&want)
+                .map(|(g, w)| f64::from(*g) - f64::from(*w))
+                .fold(
+                    0f64,
+                    |m, d| if d.is_nan() { f64::NAN } else { m.max(d.abs()) },
+                );
+            let stream_max_abs = match model {
+                AnyModel::Pi(m) => stream_diff(Arc::new(m), &setup, &tokens, args.seed)?,
+                AnyModel::SmolVla(m) => stream_diff(Arc::new(m), &setup, &tokens, args.seed)?,
+            };
+            let tolerance = match dtype {
+                DtypeArg::F32 => args.tol_f32,
+                DtypeArg::Bf16 => args.tol_bf16,
+            };
+            let (chunk_rel, stream_rel) = (chunk_max_abs / scale, stream_max_abs / scale);
+            rows.push(SelftestRow {
+                arch: arch.clone(),
+                dtype: dtype_name(dtype.burn()).to_string(),
+                chunk_max_abs,
+                chunk_rel,
+                stream_rel,
+                tolerance,
+                // NaN compares false: a NaN anywhere fails.
+                pass: chunk_rel <= tolerance && stream_rel <= tolerance,
+                device_s: t0.elapsed().as_secs_f64(),
+            });
+        }
+    }
+    emit(io.out, &table(args.device, &rows))?;
+    if let Some(path) = &args.json {
+        std::fs::write(path, to_json(&rows)?).map_err(|e| CliError::io("cannot write", path, e))?;
+    }
+    let failed: Vec<String> = rows
+        .iter()
+        .filter(|r| !r.pass)
+        .map(|r| format!("{} {}", r.arch, r.dtype))
+        .collect();
+    if failed.is_empty() {
+        Ok(())
+    } else {
+        Err(CliError::CheckFailed(format!(
+            "over tolerance on {}: {}",
+            args.device.name(),
+            failed.join(", ")
+        )))
+    }
+}
+
+/// Reflex vs Standard on the device over a wrapping window: max |difference|.
+fn stream_diff<M: StreamingModel + 'static>(
+    model: Arc<M>,
+    s: &Setup,
+    tokens: &[u32],
+    seed: u64,
+) -> Result<f64> {
+    let frame_len = model.frame_len(s.cameras, tokens.len());
+    let mut lock = Lockstep::new(
+        &model,
+        StreamConfig::new(2, 0, frame_len),
+        &[Strategy::Standard, Strategy::Reflex],
+    )?;
+    let device = model.device().clone();
+    for k in 0..4 {
+        let inputs = s.camera().frame(0.02 * k as f64, tokens, &device);
+        let state = s.state(model.as_ref(), k);
+        lock.step(
+            &inputs,
+            k as u64,
+            state.as_ref(),
+            &Noise::Seeded(seed + k as u64),
+            false,
+        )?;
+    }
+    Ok(lock.max_abs_diff(1))
+}
+
+fn table(device: DeviceArg, rows: &[SelftestRow]) -> String {
+    let mut t = format!(
+        "## selftest: {} vs the CPU f32 oracle\n\n| arch | dtype | chunk max abs | chunk rel | \
+         Reflex vs Standard rel | tolerance | result | device s |\n|---|---|---|---|---|---|---|---|\n",
+        device.name()
+    );
+    for r in rows {
+        t += &format!(
+            "| {} | {} | {:.3e} | {:.3e} | {:.3e} | {:.1e} | {} | {:.1} |\n",
+            r.arch,
+            r.dtype,
+            r.chunk_max_abs,
+            r.chunk_rel,
+            r.stream_rel,
+            r.tolerance,
+            if r.pass { "pass" } else { "FAIL" },
+            r.device_s
+        );
+    }
+    t
+}
