@@ -7,8 +7,10 @@
 //! f32 1e-5, bf16 1e-2; 2e-3 in f32 where burn's matmul is part of the computation (its f32
 //! path may run on TF32 tensor cores). Prints a table, writes JSON, exits non-zero on failure.
 //!
-//! Usage: `kernel-selftest [--seed N] [--json PATH] [--quick] [--only GROUP]` (groups: rms_norm,
-//! adaptive, glu, residual, rope, merge, attention, packed)
+//! Usage: `kernel-selftest [--seed N] [--json PATH] [--quick] [--only GROUP] [--dtype f32|bf16]
+//! [--device cuda|cpu]` (groups: rms_norm, adaptive, glu, residual, rope, merge, attention,
+//! packed; `--quick` drops the largest shapes; `--device cpu`, with the `cubecl-cpu` feature,
+//! runs everything on cubecl's CPU runtime through burn's cubecl backend)
 
 mod shared;
 
@@ -94,7 +96,7 @@ impl Suite {
             (5, 13, false),
         ];
         if self.quick {
-            cases.truncate(1);
+            cases.retain(|c| c.0 * c.1 < 1 << 20);
         }
         for (rows, d, unit_offset) in cases {
             let dev = self.device.clone();
@@ -214,7 +216,7 @@ impl Suite {
             (5, 13, GluActivation::Silu),
         ];
         if self.quick {
-            cases.truncate(1);
+            cases.retain(|c| c.0 * c.1 < 1 << 20);
         }
         for (rows, m, act) in cases {
             let dev = self.device.clone();
@@ -652,6 +654,8 @@ fn main() {
     let mut json = None;
     let mut quick = false;
     let mut only: Option<String> = None;
+    let mut device_name = String::from("cuda");
+    let mut dtypes = vec![DType::F32, DType::BF16];
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -659,6 +663,14 @@ fn main() {
             "--json" => json = args.next(),
             "--quick" => quick = true,
             "--only" => only = args.next(),
+            "--device" => device_name = args.next().expect("--device cuda|cpu"),
+            "--dtype" => {
+                dtypes = match args.next().as_deref() {
+                    Some("f32") => vec![DType::F32],
+                    Some("bf16") => vec![DType::BF16],
+                    _ => vec![DType::F32, DType::BF16],
+                }
+            }
             other => panic!("unknown argument {other}"),
         }
     }
@@ -670,8 +682,16 @@ fn main() {
         "tolerances: f32 1e-5 (2e-3 where burn's matmul is involved: its f32 path may use TF32), bf16 1e-2"
     );
     reflex_kernels::poison_outputs(true);
+    let device = match device_name.as_str() {
+        // cubecl's CPU runtime through burn's cubecl backend: the whole dispatch path off-GPU.
+        #[cfg(feature = "cubecl-cpu")]
+        "cpu" => Device::cpu(),
+        "cuda" => Device::cuda(0),
+        other => panic!("unknown device {other} (cpu needs the cubecl-cpu feature)"),
+    };
+    println!("device: {device_name}");
     let mut suite = Suite {
-        device: Device::cuda(0),
+        device,
         rng: Rng::new(seed),
         checks: Vec::new(),
         quick,
@@ -687,7 +707,7 @@ fn main() {
         ("attention", Suite::attention),
         ("packed", Suite::packed),
     ];
-    for dtype in [DType::F32, DType::BF16] {
+    for dtype in dtypes {
         println!("== {} ==", shared::dtype_name(dtype));
         for (name, group) in groups {
             if only.as_ref().is_some_and(|o| o != name) {
