@@ -203,4 +203,168 @@ mod tests {
             Err(CacheError::ZeroSize { what: "kv_heads" })
         );
     }
+
+    /// What a row of a buffer holds, in the naive reference.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    enum Row {
+        /// Row `i` of the pinned prefix.
+        Prefix(usize),
+        /// Row `i` of the frame in logical (merged) place or ring slot `f`.
+        Frame(usize, usize),
+        /// Row `i` of the dynamic region.
+        Dynamic(usize),
+        /// Allocated but not active.
+        Unused,
+    }
+
+    /// The ring as a list of rows, built slot by slot, row by row.
+    fn naive_ring(r: Regions) -> Vec<Row> {
+        let mut rows = Vec::new();
+        for slot in 0..r.max_frames {
+            for i in 0..r.frame_len {
+                rows.push(Row::Frame(slot, i));
+            }
+        }
+        rows
+    }
+
+    /// The merged buffer with `n` frames merged, built region by region, row by row: `P`, the
+    /// `n` frames, `D`, then the rows left over for the frames not (yet) in the window.
+    fn naive_merged(r: Regions, n: usize) -> Vec<Row> {
+        let mut rows = Vec::new();
+        for i in 0..r.prefix_len {
+            rows.push(Row::Prefix(i));
+        }
+        for f in 0..n {
+            for i in 0..r.frame_len {
+                rows.push(Row::Frame(f, i));
+            }
+        }
+        for i in 0..r.dynamic_len {
+            rows.push(Row::Dynamic(i));
+        }
+        for _ in n..r.max_frames {
+            for _ in 0..r.frame_len {
+                rows.push(Row::Unused);
+            }
+        }
+        rows
+    }
+
+    /// The first invalid field in the order the crate checks them, by a separate predicate.
+    fn naive_error(r: Regions, kv: KvShape) -> Option<CacheError> {
+        let fields = [
+            ("frame_len", r.frame_len),
+            ("max_frames", r.max_frames),
+            ("dynamic_len", r.dynamic_len),
+            ("layers", kv.layers),
+            ("kv_heads", kv.kv_heads),
+            ("head_dim", kv.head_dim),
+        ];
+        if let Some((what, _)) = fields.iter().find(|(_, v)| *v == 0) {
+            return Some(CacheError::ZeroSize { what });
+        }
+        (kv.head_dim % 2 == 1).then_some(CacheError::OddHeadDim(kv.head_dim))
+    }
+
+    mod prop {
+        use proptest::prelude::*;
+
+        use super::*;
+
+        fn sizes() -> impl Strategy<Value = (Regions, KvShape)> {
+            (
+                0usize..9,
+                0usize..7,
+                0usize..6,
+                0usize..5,
+                0usize..4,
+                0usize..3,
+                0usize..9,
+            )
+                .prop_map(|(l, f, n, s, layers, kvh, hd)| {
+                    (
+                        regions(l, f, n, s),
+                        KvShape {
+                            layers,
+                            kv_heads: kvh,
+                            head_dim: hd,
+                        },
+                    )
+                })
+        }
+
+        proptest! {
+            #![proptest_config(ProptestConfig::with_cases(512))]
+
+            /// Validation accepts exactly the layouts the naive predicate accepts, with the same
+            /// error, and a built layout hands its sizes back unchanged.
+            #[test]
+            fn validation_matches_naive((r, kv) in sizes()) {
+                let got = CacheLayout::new(r, kv);
+                match naive_error(r, kv) {
+                    Some(e) => prop_assert_eq!(got, Err(e)),
+                    None => {
+                        let lay = got.unwrap();
+                        prop_assert_eq!(lay.regions(), r);
+                        prop_assert_eq!(lay.kv_shape(), kv);
+                        prop_assert_eq!(
+                            (lay.prefix_len(), lay.frame_len(), lay.max_frames(), lay.dynamic_len()),
+                            (r.prefix_len, r.frame_len, r.max_frames, r.dynamic_len)
+                        );
+                        prop_assert_eq!(
+                            (lay.layers(), lay.kv_heads(), lay.head_dim()),
+                            (kv.layers, kv.kv_heads, kv.head_dim)
+                        );
+                    }
+                }
+            }
+
+            /// Every row count and range of the layout equals what the enumerated ring and
+            /// merged buffers show: slot ranges, region starts, active and context rows for every
+            /// `n ≤ N`, the merged size, the position bound.
+            #[test]
+            fn row_arithmetic_matches_naive(
+                l in 0usize..9, f in 1usize..7, n in 1usize..6, s in 1usize..5,
+            ) {
+                let r = regions(l, f, n, s);
+                let lay = CacheLayout::new(r, KV).unwrap();
+
+                let ring = naive_ring(r);
+                prop_assert_eq!(lay.ring_rows(), ring.len());
+                for slot in 0..n {
+                    let rows: Vec<usize> = (0..ring.len())
+                        .filter(|&i| matches!(ring[i], Row::Frame(sl, _) if sl == slot))
+                        .collect();
+                    let range = lay.slot_rows(slot);
+                    prop_assert_eq!(range.clone().collect::<Vec<_>>(), rows.clone());
+                    // Row `i` of the range is the slot's row `i`.
+                    for (i, row) in range.enumerate() {
+                        prop_assert_eq!(ring[row], Row::Frame(slot, i));
+                    }
+                }
+
+                for frames in 0..=n {
+                    let merged = naive_merged(r, frames);
+                    prop_assert_eq!(lay.merged_rows(), merged.len());
+                    prop_assert_eq!(lay.max_positions(), merged.len());
+                    let active = merged.iter().filter(|x| **x != Row::Unused).count();
+                    prop_assert_eq!(lay.active_rows(frames), active);
+                    // The active rows are a prefix of the buffer.
+                    prop_assert!(merged[..active].iter().all(|x| *x != Row::Unused));
+                    // D starts at context_rows(n) and every row before it is P or a frame.
+                    let d_start = merged.iter().position(|x| *x == Row::Dynamic(0)).unwrap();
+                    prop_assert_eq!(lay.context_rows(frames), d_start);
+                    prop_assert!(merged[..d_start]
+                        .iter()
+                        .all(|x| matches!(x, Row::Prefix(_) | Row::Frame(..))));
+                    // Frame `k` of the merge sits where slot `k`'s rows sit, shifted by `L`.
+                    for k in 0..frames {
+                        let first = merged.iter().position(|x| *x == Row::Frame(k, 0)).unwrap();
+                        prop_assert_eq!(first, l + lay.slot_rows(k).start);
+                    }
+                }
+            }
+        }
+    }
 }

@@ -6,6 +6,10 @@
 //!
 //! ## Bookkeeping (pure Rust, no tensors)
 //! - [`CacheLayout`]: `L`, `F`, `N`, `S`, layers, kv heads, head dim, and the row arithmetic.
+//!
+//! Each piece is tested by unit tests and by proptests against a deliberately naive reference
+//! (`CacheLayout`: buffers enumerated row by row, region by region; [`Ring`]: a `VecDeque`;
+//! positions and masks: per-token enumerations).
 //! - [`Ring`]: write pointer, logical (oldest-first) order, eviction count.
 //! - [`positions`]: RoPE position ids of every region (`cumsum(valid) − 1`; a pad token takes
 //!   the previous valid token's position, 0 if none: it is masked anyway).
@@ -90,6 +94,21 @@
 //! merges, dynamic writes and resets. Host-side bookkeeping (positions, masks, the cos/sin rows
 //! of a merge) and the transient outputs of the rotation are ordinary small allocations; the
 //! buffers never move.
+//!
+//! ### Measured (`benches/cache.rs`)
+//! `cargo bench -p reflex-cache --bench cache` (criterion), flex, f32, L = 16, F = 64, S = 17
+//! (Pi0: state + 16 actions), 2 layers, 1 kv head, head dim 64, window full (every push evicts),
+//! on the 2-core x86_64 dev box while other builds were running (so the absolute numbers are
+//! inflated and noisy; the shapes are the point):
+//!
+//! | N | 1 | 2 | 4 | 8 | 16 |
+//! |---|---|---|---|---|---|
+//! | `push_frame` | ≈ 8–10 µs | ≈ 8–10 µs | ≈ 8–10 µs | ≈ 8–10 µs | ≈ 8–10 µs |
+//! | `merge` | 40 µs | 60 µs | 105 µs | 210 µs | 426 µs |
+//!
+//! `push_frame` is constant in N (it writes one slot's F rows per layer in place); `merge` is
+//! linear in N, ≈ 25 µs per frame of 64 rows (it gathers and rotates all N·F window rows of every
+//! layer), as the paper's cost model says.
 //!
 //! ### Errors
 //! Wrong layer counts, shapes, dtypes, devices, validity lengths and out-of-order calls return a
