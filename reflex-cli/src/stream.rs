@@ -54,6 +54,17 @@ pub struct Workload {
     pub frame_tokens: usize,
     /// H, actions per chunk.
     pub chunk_size: usize,
+    /// `fused` (reflex-kernels' CUDA kernels) or `plain ops`.
+    pub kernels: String,
+}
+
+/// Which implementation the model's fused ops take on `device`.
+pub(crate) fn kernels_label(device: &Device) -> &'static str {
+    if reflex_kernels::fused_enabled() && reflex_kernels::is_kernel_device(device) {
+        "fused"
+    } else {
+        "plain ops"
+    }
 }
 
 /// What the model-generic part of a streaming command needs to know about the checkpoint.
@@ -165,6 +176,7 @@ impl Setup {
             window,
             frame_tokens,
             chunk_size: model.geometry().chunk,
+            kernels: kernels_label(model.device()).to_string(),
         }
     }
 

@@ -51,6 +51,10 @@ pub struct BenchArgs {
     /// Seed of `--random`'s weights.
     #[arg(long, default_value_t = 0, requires = "random")]
     pub weights_seed: u64,
+    /// Run the plain burn ops instead of reflex-kernels' fused CUDA kernels (a fused vs
+    /// unfused comparison on the GPU; the CPU always runs the plain ops).
+    #[arg(long)]
+    pub unfused: bool,
     /// Where to run.
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     pub device: DeviceArg,
@@ -221,6 +225,8 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
         check_svg_path(p)?;
     }
     let device = args.device.device()?;
+    // Before loading: fused weights are packed at load.
+    reflex_kernels::set_fused(!args.unfused);
     let (setup, model) = match &args.random {
         Some(name) => Setup::random(name, args.weights_seed, &device, args.dtype)?,
         None => {
@@ -419,8 +425,8 @@ pub fn markdown(r: &BenchReport) -> String {
     let w = &r.workload;
     let _ = writeln!(
         t,
-        "# reflex bench: {} ({}, {} {})\n",
-        w.checkpoint, w.model, w.device, w.dtype
+        "# reflex bench: {} ({}, {} {}, {})\n",
+        w.checkpoint, w.model, w.device, w.dtype, w.kernels
     );
     if let Some(c) = &w.caveat {
         let _ = writeln!(t, "_{c}._\n");

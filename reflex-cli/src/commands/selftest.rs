@@ -16,7 +16,7 @@ use crate::checkpoint::AnyModel;
 use crate::device::{DeviceArg, DtypeArg, dtype_name};
 use crate::error::{CliError, Result};
 use crate::sched::synthetic_prompt;
-use crate::stream::{Lockstep, Setup};
+use crate::stream::{Lockstep, Setup, kernels_label};
 use crate::{Io, emit, to_json};
 
 /// `reflex selftest`.
@@ -43,6 +43,9 @@ pub struct SelftestArgs {
     /// Seed of the weights, frames and noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Check the plain burn ops on the device instead of reflex-kernels' fused kernels.
+    #[arg(long)]
+    pub unfused: bool,
     /// Also write the rows as JSON to this file.
     #[arg(long, value_name = "PATH")]
     pub json: Option<std::path::PathBuf>,
@@ -79,6 +82,7 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
     }
     let device = args.device.device()?;
     let cpu = DeviceArg::Cpu.device()?;
+    reflex_kernels::set_fused(!args.unfused);
     let mut rows = Vec::new();
     for arch in &args.archs {
         io.note(format!("selftest: {arch} on the CPU oracle (f32)"));
@@ -134,7 +138,7 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
             });
         }
     }
-    emit(io.out, &table(args.device, &rows))?;
+    emit(io.out, &table(args.device, kernels_label(&device), &rows))?;
     if let Some(path) = &args.json {
         std::fs::write(path, to_json(&rows)?).map_err(|e| CliError::io("cannot write", path, e))?;
     }
@@ -182,9 +186,9 @@ fn stream_diff<M: StreamingModel + 'static>(
     Ok(lock.max_abs_diff(1))
 }
 
-fn table(device: DeviceArg, rows: &[SelftestRow]) -> String {
+fn table(device: DeviceArg, kernels: &str, rows: &[SelftestRow]) -> String {
     let mut t = format!(
-        "## selftest: {} vs the CPU f32 oracle\n\n| arch | dtype | chunk max abs | chunk rel | \
+        "## selftest: {} ({kernels}) vs the CPU f32 oracle\n\n| arch | dtype | chunk max abs | chunk rel | \
          Reflex vs Standard rel | tolerance | result | device s |\n|---|---|---|---|---|---|---|---|\n",
         device.name()
     );
