@@ -37,8 +37,8 @@
 //! The paper claims that in BF16 a plain norm collapses after 120–220 streaming steps, an
 //! f32-norm-only variant lasts 700–1200 and AdaRMSNorm more than 2000 with no NaN/Inf. The
 //! example `examples/stability.rs` checks this on a standalone stand-in for the action expert
-//! (bf16 stack of norm + GeGLU MLP blocks, no attention; rerun on the real expert once the models
-//! exist): fresh N(0, I) noise at t = 1 every chunk, 10 Euler flow steps, the next chunk
+//! (bf16 stack of norm + GeGLU MLP blocks, no attention; the rerun on the real expert is in the
+//! next section): fresh N(0, I) noise at t = 1 every chunk, 10 Euler flow steps, the next chunk
 //! conditioned on this chunk's last action (clamped to ±2, the only state carried across chunks),
 //! residual stream at RMS ≈ 90 with two outlier channels at ±600 (max |h| ≈ 750).
 //!
@@ -80,8 +80,58 @@
 //! it. In this setting nothing can accumulate: each chunk restarts from fresh noise and the only
 //! channel between chunks is the clamped state, so a per-chunk error of 3e-3 stays 3e-3. A
 //! collapse, if real, needs a mechanism this stand-in lacks (attention over cached bf16 K/V,
-//! the real expert's weights and activation statistics, or state that is not bounded); the study
-//! is to be rerun on the real expert.
+//! the real expert's weights and activation statistics, or state that is not bounded); the
+//! rerun on the real expert follows.
+//!
+//! ## Rerun on the real expert (`reflex-models/examples/stability_expert.rs`)
+//!
+//! The tiny LeRobot 0.6.1 PI0.5 and PI0 fixture checkpoints
+//! (`tests/fixtures/lerobot-0.6.1/{pi05,pi0}/checkpoint`: the real PaliGemma + Gemma-expert
+//! architecture at toy size: 2 layers, VLM width 64, expert width 48, chunk 10, 10 Euler steps),
+//! loaded with `PiModel::load_dir` (adding the case's `arch` section when the tiny config cannot
+//! pin the architecture, as the models' fixture tests do) in bf16 (`LoadOptions { dtype:
+//! Some(BF16) }`, burn-flex), streamed through `reflex-models`' `StreamingPolicy` (Reflex
+//! strategy: ring window of N = 2 frames, each a fresh synthetic frame of 2 cameras and 16
+//! prompt tokens encoded once, merged with RoPE at its window position, 10 expert steps per
+//! chunk attending the merged bf16 K/V), with fresh N(0, I) noise (`Noise::Seeded`) at t = 1
+//! every chunk. PI0's state for the next chunk is this chunk's last bf16 action (clamped to ±2).
+//! Every K chunks the same checkpoint loaded in f32 runs the same chunk on the same window
+//! (same frames, same `seq_id`s, same state and noise); NaN/Inf is checked on every chunk. Same
+//! collapse definition as above (NaN/Inf, or rel. err `max|a − a_f32| / max|a_f32|` > 0.25).
+//!
+//! Only the **f32-statistics** variant runs on the real expert: the models build their decoder
+//! norms from this crate's [`RmsNorm`] / [`AdaptiveRmsNorm`], whose statistics are f32 by
+//! contract, and this crate has no bf16-statistics mode to switch them to (adding a global
+//! switch would silently break that contract for every user; a per-model option belongs in
+//! `reflex-models`' loader, outside this change). The bf16-statistics and AdaRMSNorm variants
+//! exist only in the stand-in above.
+//!
+//! Dev box: 2-core AMD EPYC x86_64 VM, shared with other engineers' builds (load ≈ 3 on 2
+//! cores, so ms per chunk are inflated and noisy), burn-flex, dev profile (dependencies at
+//! opt-level 3, as the workspace's `[profile.dev.package."*"]` sets).
+//!
+//! `cargo run -p reflex-models --example stability_expert -- --model both --chunks 2000
+//! --compare-every 1` (every chunk compared; 94 s wall):
+//!
+//! | model (norm statistics) | max stable chunks | NaN/Inf events | compared chunks over bound | rel. err median / p99 / max | bf16 ms per chunk | f32 ms per compared chunk |
+//! |---|---|---|---|---|---|---|
+//! | PI0.5 (f32 stats, adaptive norms) | 2000 of 2000 (no collapse observed) | 0 | 0 of 2000 | 2.89e-3 / 4.80e-3 / 6.07e-3 | 13.78 | 9.47 |
+//! | PI0 (f32 stats) | 2000 of 2000 (no collapse observed) | 0 | 0 of 2000 | 6.60e-3 / 1.23e-2 / 1.51e-2 | 13.46 | 9.08 |
+//!
+//! `… -- --model both --chunks 10000 --compare-every 10` (100,000 denoising steps per model;
+//! 340 s wall):
+//!
+//! | model (norm statistics) | max stable chunks | NaN/Inf events | compared chunks over bound | rel. err median / p99 / max | bf16 ms per chunk | f32 ms per compared chunk |
+//! |---|---|---|---|---|---|---|
+//! | PI0.5 (f32 stats, adaptive norms) | 10000 of 10000 (no collapse observed) | 0 | 0 of 1000 | 2.88e-3 / 4.68e-3 / 5.91e-3 | 14.47 | 11.51 |
+//! | PI0 (f32 stats) | 10000 of 10000 (no collapse observed) | 0 | 0 of 1000 | 6.77e-3 / 1.24e-2 / 1.89e-2 | 15.86 | 12.65 |
+//!
+//! ("f32 ms per compared chunk" includes the f32 policy's encodes of that chunk's window
+//! frames.) **No collapse observed** on the real expert either: the bf16 error stays at the
+//! bf16 rounding level (PI0.5 ~3e-3, PI0 ~7e-3, its state feedback adding a little) and does not
+//! drift between the first 2,000 chunks and 10,000. Caveat: these are the tiny fixture weights,
+//! not a trained checkpoint (no trained Gemma activation statistics or massive activations) and a 2-frame window; the full-size
+//! checkpoints were not available here.
 //!
 //! Latency: on burn-flex (CPU) the f32-statistics norm is *faster* than the all-bf16 one, because
 //! flex's bf16 element-wise ops are slower than one cast to f32 plus f32 ops; so the "added

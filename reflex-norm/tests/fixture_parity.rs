@@ -97,9 +97,19 @@ fn timestep_embedding_matches_all_three_models() {
         assert_eq!(shape, [1, 48]);
         let got = timestep_embedding_host(&[1.0], 48, 4e-3, 4.0).unwrap();
         let e = rel_err(&f64s(&got), &f64s(&want));
-        let same = got.iter().zip(&want).filter(|(a, b)| a == b).count();
+        let same = got
+            .iter()
+            .zip(&want)
+            .filter(|(a, b)| a.to_bits() == b.to_bits())
+            .count();
         eprintln!("{model} time_emb_t0: rel err {e:.2e}, {same}/48 bitwise equal");
-        assert!(e <= 1e-6, "{model}: rel err {e}");
+        // The crate docs claim bitwise equality with the reference: assert it, bit for bit.
+        let got_bits: Vec<u32> = got.iter().map(|x| x.to_bits()).collect();
+        let want_bits: Vec<u32> = want.iter().map(|x| x.to_bits()).collect();
+        assert_eq!(
+            got_bits, want_bits,
+            "{model}: not bitwise equal (rel err {e})"
+        );
         for device in devices() {
             let t = timestep_embedding(&[1.0], 48, 4e-3, 4.0, &device).unwrap();
             assert_eq!(t.dims(), [1, 48]);
