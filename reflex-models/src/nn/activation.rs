@@ -1,28 +1,11 @@
 //! Activations, evaluated in f32 whatever the activation dtype (as PyTorch's CPU/CUDA kernels
-//! do for bf16/f16 inputs) and cast back once.
+//! do for bf16/f16 inputs) and cast back once. The bodies are reflex-kernels' references, the
+//! one copy the fused gated MLP is checked against.
 
 use burn::prelude::*;
-use burn::tensor::DType;
+use reflex_kernels::GluActivation;
+pub use reflex_kernels::reference::{gelu_tanh, silu};
 use serde::{Deserialize, Serialize};
-
-/// `sqrt(2/π)`.
-const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
-
-/// tanh-approximated GELU (`gelu_pytorch_tanh`):
-/// `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`.
-pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    let dtype = x.dtype();
-    let x = x.cast(DType::F32);
-    let cube = x.clone() * x.clone() * x.clone();
-    let inner = (x.clone() + cube * 0.044715) * SQRT_2_OVER_PI;
-    (x * 0.5 * (inner.tanh() + 1.0)).cast(dtype)
-}
-
-/// SiLU, `x · sigmoid(x)`.
-pub fn silu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    let dtype = x.dtype();
-    burn::tensor::activation::silu(x.cast(DType::F32)).cast(dtype)
-}
 
 /// The MLP activations the supported checkpoints use (HF `hidden_act` names).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -44,6 +27,14 @@ impl Activation {
         }
     }
 
+    /// The gated-MLP kernel's name for this activation.
+    pub fn glu(self) -> GluActivation {
+        match self {
+            Self::GeluTanh => GluActivation::GeluTanh,
+            Self::Silu => GluActivation::Silu,
+        }
+    }
+
     /// Applies the activation.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         match self {
@@ -57,6 +48,9 @@ impl Activation {
 mod tests {
     use super::*;
     use burn::tensor::TensorData;
+
+    /// `sqrt(2/π)`.
+    const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
 
     #[test]
     fn gelu_tanh_matches_formula_in_f64() {

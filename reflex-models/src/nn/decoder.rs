@@ -9,6 +9,7 @@
 
 use burn::nn::{Embedding, Linear};
 use burn::prelude::*;
+use reflex_kernels::{GateUpWeights, PackedGateUp, SeparateGateUp, gated_residual};
 use reflex_norm::{AdaptiveRmsNorm, AdaptiveRmsNormConfig, RmsNorm, RmsNormConfig};
 
 use super::activation::Activation;
@@ -126,14 +127,6 @@ impl DecoderNorm {
     }
 }
 
-/// `x + y` or, with a gate, `x + y·gate` (Pi0.5's gated residual).
-pub fn gated_residual(x: Tensor<2>, y: Tensor<2>, gate: Option<Tensor<2>>) -> Tensor<2> {
-    match gate {
-        Some(g) => x + y * g,
-        None => x + y,
-    }
-}
-
 /// Q/K/V/O projections of one attention block.
 #[derive(Module, Debug)]
 pub struct AttentionProj {
@@ -219,33 +212,37 @@ impl AttentionProj {
 /// Gated MLP `down(act(gate(h)) ⊙ up(h))` (GeGLU for Gemma, SwiGLU for Llama).
 #[derive(Module, Debug)]
 pub struct GatedMlp {
-    /// `d_model → mlp_dim`.
-    pub gate_proj: Linear,
-    /// `d_model → mlp_dim`.
-    pub up_proj: Linear,
+    /// `d_model → mlp_dim` gate and up projections with the activation: packed into one matmul
+    /// plus one fused kernel on CUDA, the two projections and the reference ops elsewhere.
+    pub gate_up: PackedGateUp,
     /// `mlp_dim → d_model`.
     pub down_proj: Linear,
-    /// The activation on the gate branch.
-    #[module(skip)]
-    pub activation: Activation,
 }
 
 impl GatedMlp {
-    /// Loads `gate_proj`, `up_proj`, `down_proj` (no biases) under `vb`.
+    /// Loads `gate_proj`, `up_proj`, `down_proj` (no biases) under `vb`; gate/up are packed when
+    /// `vb`'s device runs fused kernels ([`reflex_kernels::set_fused`] decides, at load).
     pub fn load(vb: &VarBuilder, d_model: usize, mlp_dim: usize, activation: Activation) -> Self {
+        let gate = vb.linear("gate_proj", d_model, mlp_dim, false);
+        let up = vb.linear("up_proj", d_model, mlp_dim, false);
+        let act = activation.glu();
+        let gate_up = PackedGateUp::new(gate.clone(), up.clone(), act).unwrap_or_else(|_| {
+            // A placeholder after a recorded load problem (a missing tensor): loading fails anyway.
+            PackedGateUp {
+                weights: GateUpWeights::Separate(SeparateGateUp { gate, up }),
+                activation: act,
+            }
+        });
         Self {
-            gate_proj: vb.linear("gate_proj", d_model, mlp_dim, false),
-            up_proj: vb.linear("up_proj", d_model, mlp_dim, false),
+            gate_up,
             down_proj: vb.linear("down_proj", mlp_dim, d_model, false),
-            activation,
         }
     }
 
     /// # Shapes
     /// - `h`: `[..., d_model]` → `[..., d_model]`
-    pub fn forward<const R: usize>(&self, h: Tensor<R>) -> Tensor<R> {
-        let g = self.activation.forward(self.gate_proj.forward(h.clone()));
-        self.down_proj.forward(g * self.up_proj.forward(h))
+    pub fn forward<const R: usize>(&self, h: Tensor<R>) -> crate::Result<Tensor<R>> {
+        Ok(self.down_proj.forward(self.gate_up.forward(h)?))
     }
 }
 
@@ -338,9 +335,9 @@ impl DecoderLayer {
         gate: Option<Tensor<2>>,
         cond: Option<&Tensor<2>>,
     ) -> crate::Result<Tensor<2>> {
-        let x = gated_residual(x, self.self_attn.out::<3, 2>(attn), gate);
+        let x = gated_residual(x, self.self_attn.out::<3, 2>(attn), gate)?;
         let (h, gate) = self.post_attention_layernorm.forward(x.clone(), cond)?;
-        Ok(gated_residual(x, self.mlp.forward(h), gate))
+        Ok(gated_residual(x, self.mlp.forward(h)?, gate)?)
     }
 }
 
