@@ -10,7 +10,7 @@
 //! ([`crate::pi0`]). It is kept as the reference the split is tested against.
 
 use burn::prelude::*;
-use reflex_cache::apply_rotate_half;
+use reflex_kernels::rope;
 
 use super::attention::attention;
 use super::decoder::DecoderLayer;
@@ -50,8 +50,8 @@ pub fn joint_layer(
         vs.push(p.v);
         gates.push(p.gate);
     }
-    let q = apply_rotate_half(Tensor::cat(qs, 0), cos, sin);
-    let k = apply_rotate_half(Tensor::cat(ks, 0), cos, sin);
+    let q = rope(Tensor::cat(qs, 0), cos, sin)?;
+    let k = rope(Tensor::cat(ks, 0), cos, sin)?;
     let v = Tensor::cat(vs, 0);
     let a = attention(
         q.unsqueeze_dim(0),

@@ -2,7 +2,7 @@
 
 use burn::prelude::*;
 use burn::tensor::{DType, Int, TensorData};
-use reflex_cache::apply_rotate_half;
+use reflex_kernels::rope;
 
 use super::context::{Context, LayerKv, SegmentKv};
 use super::head::Suffix;
@@ -151,7 +151,7 @@ impl PiModel {
     pub fn rotate(&self, x: Tensor<3>, positions: &[usize]) -> Result<Tensor<3>> {
         self.check_positions(positions)?;
         let (cos, sin) = self.rope.cos_sin(positions, &self.device);
-        Ok(apply_rotate_half(x, &cos, &sin))
+        Ok(rope(x, &cos, &sin)?)
     }
 
     /// The segment's context form: every layer's keys rotated at the segment's own positions.
@@ -161,11 +161,13 @@ impl PiModel {
         let layers = seg
             .layers
             .iter()
-            .map(|l| LayerKv {
-                k: apply_rotate_half(l.k.clone(), &cos, &sin),
-                v: l.v.clone(),
+            .map(|l| {
+                Ok(LayerKv {
+                    k: rope(l.k.clone(), &cos, &sin)?,
+                    v: l.v.clone(),
+                })
             })
-            .collect();
+            .collect::<Result<_>>()?;
         Context::new(layers, seg.valid.clone())
     }
 
@@ -217,8 +219,8 @@ impl PiModel {
             if l + 1 == layers.len() {
                 break;
             }
-            let q = apply_rotate_half(p.q, &cos, &sin);
-            let k = apply_rotate_half(p.k, &cos, &sin);
+            let q = rope(p.q, &cos, &sin)?;
+            let k = rope(p.k, &cos, &sin)?;
             let (k, v) = match context {
                 Some(c) => (
                     Tensor::cat(vec![c.layers[l].k.clone(), k], 0),
@@ -364,8 +366,8 @@ impl PiModel {
         let mut x = embs;
         for (l, layer) in expert.layers.iter().enumerate() {
             let p = layer.pre_attention(&x, cond.as_ref())?;
-            let q = apply_rotate_half(p.q, &cos, &sin);
-            let k = apply_rotate_half(p.k, &cos, &sin);
+            let q = rope(p.q, &cos, &sin)?;
+            let k = rope(p.k, &cos, &sin)?;
             let a = attend.attend(l, q, k, p.v)?;
             x = layer.post_attention(x, a, p.gate, cond.as_ref())?;
         }

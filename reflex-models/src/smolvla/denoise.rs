@@ -3,7 +3,8 @@
 
 use burn::prelude::*;
 use burn::tensor::DType;
-use reflex_cache::{SuffixRule, apply_rotate_half, mask_tensor};
+use reflex_cache::{SuffixRule, mask_tensor};
+use reflex_kernels::rope;
 
 use super::forward::shape_err;
 use super::masks::{cross_mask, suffix_rule};
@@ -192,8 +193,8 @@ impl SmolVlaModel {
             let a = match kind {
                 ExpertLayerKind::SelfAttn => {
                     let p = layer.pre_attention(&x, None)?;
-                    let q = apply_rotate_half(p.q, &cos, &sin);
-                    let k = apply_rotate_half(p.k, &cos, &sin);
+                    let q = rope(p.q, &cos, &sin)?;
+                    let k = rope(p.k, &cos, &sin)?;
                     attend.attend(l, q, k, p.v)?
                 }
                 ExpertLayerKind::CrossAttn => {
@@ -206,7 +207,7 @@ impl SmolVlaModel {
                         .q_proj
                         .forward(h)
                         .reshape([chunk, heads, hd]);
-                    let q = apply_rotate_half(q, &cos0, &sin0);
+                    let q = rope(q, &cos0, &sin0)?;
                     attention(
                         q.unsqueeze_dim(0),
                         kv.k.clone().unsqueeze_dim(0),

@@ -3,7 +3,8 @@
 
 use burn::prelude::*;
 use burn::tensor::{DType, Int, TensorData};
-use reflex_cache::{apply_rotate_half, mask_tensor};
+use reflex_cache::mask_tensor;
+use reflex_kernels::rope;
 
 use super::model::SmolVlaModel;
 use crate::error::{ModelError, Result};
@@ -198,7 +199,7 @@ impl SmolVlaModel {
     pub fn rotate(&self, x: Tensor<3>, positions: &[usize]) -> Result<Tensor<3>> {
         self.check_positions(positions)?;
         let (cos, sin) = self.rope.cos_sin(positions, &self.device);
-        Ok(apply_rotate_half(x, &cos, &sin))
+        Ok(rope(x, &cos, &sin)?)
     }
 
     /// The segment's context form: every layer's keys rotated at the segment's own positions.
@@ -208,11 +209,13 @@ impl SmolVlaModel {
         let layers = seg
             .layers
             .iter()
-            .map(|l| LayerKv {
-                k: apply_rotate_half(l.k.clone(), &cos, &sin),
-                v: l.v.clone(),
+            .map(|l| {
+                Ok(LayerKv {
+                    k: rope(l.k.clone(), &cos, &sin)?,
+                    v: l.v.clone(),
+                })
             })
-            .collect();
+            .collect::<Result<_>>()?;
         Context::new(layers, seg.valid.clone())
     }
 
@@ -264,8 +267,8 @@ impl SmolVlaModel {
             if l + 1 == layers.len() {
                 break;
             }
-            let q = apply_rotate_half(p.q, &cos, &sin);
-            let k = apply_rotate_half(p.k, &cos, &sin);
+            let q = rope(p.q, &cos, &sin)?;
+            let k = rope(p.k, &cos, &sin)?;
             let (k, v) = match context {
                 Some(c) => (
                     Tensor::cat(vec![c.layers[l].k.clone(), k], 0),
