@@ -1,5 +1,14 @@
-//! Injectable time. Every timing in the crate reads a [`Clock`]: the real monotonic clock in
-//! production, a [`MockClock`] that tests advance explicitly.
+//! Injectable time. Every timestamp and every paced sleep in the crate reads a [`Clock`]: the
+//! real monotonic clock in production, a [`MockClock`] that tests advance explicitly. Capture,
+//! launch and completion times, latencies, the hang timeout and the tick/frame pacing all go
+//! through it.
+//!
+//! Not through it: the *blocking waits* of the threaded [`crate::Pipeline`], which are bounds on
+//! how long a thread sleeps before re-checking its stop flag, not measurements. The policy
+//! thread's wait for a request and for a new frame (`Condvar::wait_timeout_while`, at most
+//! [`crate::PipelineConfig`]'s poll interval) and the shutdown's wait for each thread
+//! (`mpsc::Receiver::recv_timeout`) run on the real clock; a [`MockClock`] does not shorten or
+//! lengthen them. No metric is computed from them.
 //!
 //! Times are [`Duration`]s since the clock's own epoch (its creation for [`MonotonicClock`],
 //! zero for [`MockClock`]), so they are plain numbers that serialise and subtract without

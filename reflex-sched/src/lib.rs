@@ -74,12 +74,26 @@
 //! frame is announced). The newest frame wins: unread frames are overwritten and counted. A
 //! policy thread takes one request at a time from a single-slot mailbox, reads the newest
 //! frame, runs the policy and replies through another single-slot mailbox; the control loop
-//! (the caller's thread, [`run_control_loop`]) polls it each tick and never blocks. Nothing
+//! (the caller's thread, [`run_control_loop`]) polls it each tick and never blocks. No queue
 //! grows: every queue holds one item, the action queue is a fixed ring of C actions
-//! ([`ActionRing`]), request/chunk buffers circulate and come back, so a tick allocates
-//! nothing. Stage calls run under `catch_unwind`; errors and panics become [`SchedError`]
-//! values. Shutdown (explicit, on drop, or via [`StopSignal`]) joins each thread within a
-//! timeout and reports a thread stuck in a stage call as detached instead of hanging.
+//! ([`ActionRing`]), request/chunk buffers circulate and come back. The one thing that grows
+//! is the metrics' sample record: one `f64` of inference latency and at most one of reaction
+//! latency per completed chunk (not per tick), kept in full so that [`Metrics`]' percentiles
+//! are exact over the whole run; both vectors are reserved for 1,024 chunks, so a tick
+//! allocates nothing until a run passes 1,024 chunks, after which the tick that records a
+//! chunk may reallocate them (amortised doubling: 8 bytes per chunk, ≈ 1.4 MB a day at one
+//! chunk a second). Stage calls run under `catch_unwind`; errors and panics become
+//! [`SchedError`] values. Shutdown (explicit, on drop, or via [`StopSignal`]) joins each thread
+//! within a timeout and reports a thread stuck in a stage call as detached instead of hanging.
+//!
+//! ## Time
+//!
+//! Every timestamp (capture, launch, completion, tick), every latency and deadline, the hang
+//! timeout and the pacing of ticks and frames read the injected [`Clock`]. The threaded
+//! [`Pipeline`]'s blocking waits do not: the policy thread's wait for a request or a new frame
+//! (`Condvar::wait_timeout_while`, bounded by the poll interval) and the shutdown timeout
+//! (`recv_timeout`) run on the real clock. They only bound how long a thread sleeps before
+//! re-checking its stop flag; no metric is derived from them (see [`Clock`]).
 //!
 //! ## Determinism
 //!
@@ -88,6 +102,37 @@
 //! publishes frames at their simulated times, so [`Scenario`] runs on a [`MockClock`] are
 //! exactly reproducible and take milliseconds; [`run_responsiveness`] builds the paper's
 //! responsiveness table from them.
+//!
+//! ## Measured: the responsiveness table
+//!
+//! `cargo run --release -p reflex-sched --example responsiveness` (simulated time on a
+//! [`MockClock`], so the numbers are exact and the same on any machine; 50 Hz, C = 50, 120 s
+//! simulated per row, seed 0; the whole table takes well under a second of wall time):
+//!
+//! | mode | latency | inference p50 / p99 (ms) | reaction p50 / p95 (ms) | stall % | deadline misses | tracking RMSE |
+//! |---|---|---|---|---|---|---|
+//! | Sync | fixed 52 ms | 52 / 52 | 60 / 60 | 5.65 | 113 / 114 | 0.3970 |
+//! | AsyncNaive | fixed 52 ms | 52 / 52 | 500 / 500 | 0.00 | 0 / 121 | 0.5663 |
+//! | Reflex | fixed 52 ms | 52 / 52 | 60 / 60 | 0.00 | 0 / 120 | 0.3714 |
+//! | Sync | fixed 135 ms | 135 / 135 | 140 / 140 | 12.26 | 105 / 106 | 0.4752 |
+//! | AsyncNaive | fixed 135 ms | 135 / 135 | 500 / 500 | 0.00 | 0 / 121 | 0.5637 |
+//! | Reflex | fixed 135 ms | 135 / 135 | 140 / 140 | 0.00 | 0 / 120 | 0.4151 |
+//! | Sync | 52±20 ms | 51 / 70 | 60 / 80 | 5.84 | 112 / 113 | 0.4012 |
+//! | AsyncNaive | 52±20 ms | 52 / 71 | 500 / 500 | 0.00 | 0 / 121 | 0.5668 |
+//! | Reflex | 52±20 ms | 52 / 71 | 80 / 80 | 0.00 | 0 / 120 | 0.3821 |
+//! | Sync | heavy tail, p50 52 ms | 51 / 109 | 60 / 100 | 6.50 | 112 / 113 | 0.4073 |
+//! | AsyncNaive | heavy tail, p50 52 ms | 52 / 128 | 500 / 500 | 0.00 | 0 / 121 | 0.5668 |
+//! | Reflex | heavy tail, p50 52 ms | 52 / 128 | 100 / 140 | 0.15 | 6 / 120 | 0.4022 |
+//! | Sync | step 52→135 ms | 135 / 135 | 140 / 140 | 10.56 | 107 / 108 | 0.4580 |
+//! | AsyncNaive | step 52→135 ms | 135 / 135 | 500 / 500 | 0.00 | 0 / 121 | 0.5663 |
+//! | Reflex | step 52→135 ms | 135 / 135 | 140 / 140 | 0.13 | 2 / 120 | 0.4057 |
+//!
+//! Reflex never stalls under fixed or bounded-jitter latency (52 ms and 135 ms, K = 3 and 7
+//! ticks) and keeps Sync's reaction latency without Sync's stalls (5.7–12.3 %). AsyncNaive
+//! never stalls either, but its early chunk waits until the queue runs dry (reaction ≈ C/2 ·
+//! τ_step = 500 ms) and was conditioned on the sensor state at launch, so it tracks worst.
+//! Reflex's residual stalls (0.13–0.15 %) need a latency above K·τ_step: the heavy tail's
+//! outliers, and the step change before the estimate (and K) catches up.
 
 mod backend;
 mod blend;

@@ -108,10 +108,14 @@ impl Metrics {
     }
 }
 
+/// Chunks whose latency samples fit before the sample vectors first reallocate.
+pub(crate) const SAMPLE_RESERVE: usize = 1024;
+
 /// Accumulates a run's metrics. The counters (and the overlap range) are kept in `counts`, a
 /// [`Metrics`] whose derived fields (ticks, stall rate, percentiles, RMSE, fault) are filled
-/// in only by [`MetricsCollector::snapshot`]. Sample vectors are pre-reserved and grow per
-/// chunk at most, never per tick.
+/// in only by [`MetricsCollector::snapshot`]. The two sample vectors keep every sample (exact
+/// percentiles): they are reserved for [`SAMPLE_RESERVE`] chunks and grow by at most one entry
+/// per completed chunk, never per tick.
 #[derive(Debug, Clone)]
 pub(crate) struct MetricsCollector {
     pub counts: Metrics,
@@ -147,8 +151,8 @@ impl MetricsCollector {
                 overlap_k: None,
                 fault: None,
             },
-            latency_ms: Vec::with_capacity(1024),
-            reaction_ms: Vec::with_capacity(1024),
+            latency_ms: Vec::with_capacity(SAMPLE_RESERVE),
+            reaction_ms: Vec::with_capacity(SAMPLE_RESERVE),
             tracking_sq_sum: 0.0,
             tracking_n: 0,
         }
