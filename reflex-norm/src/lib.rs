@@ -88,9 +88,10 @@
 //! The tiny LeRobot 0.6.1 PI0.5 and PI0 fixture checkpoints
 //! (`tests/fixtures/lerobot-0.6.1/{pi05,pi0}/checkpoint`: the real PaliGemma + Gemma-expert
 //! architecture at toy size: 2 layers, VLM width 64, expert width 48, chunk 10, 10 Euler steps),
-//! loaded with `PiModel::load_dir` (adding the case's `arch` section when the tiny config cannot
-//! pin the architecture, as the models' fixture tests do) in bf16 (`LoadOptions { dtype:
-//! Some(BF16) }`, burn-flex), streamed through `reflex-models`' `StreamingPolicy` (Reflex
+//! loaded in bf16 (`LoadOptions { dtype: Some(BF16) }`, burn-flex). `PiModel::load_dir` refuses
+//! the tiny `config.json` alone (it cannot determine SigLIP's head split at width 32), so the
+//! example adds the case's `arch` section and calls `PiModel::load`, as the models' fixture
+//! tests do. The checkpoints are streamed through `reflex-models`' `StreamingPolicy` (Reflex
 //! strategy: ring window of N = 2 frames, each a fresh synthetic frame of 2 cameras and 16
 //! prompt tokens encoded once, merged with RoPE at its window position, 10 expert steps per
 //! chunk attending the merged bf16 K/V), with fresh N(0, I) noise (`Noise::Seeded`) at t = 1
@@ -125,6 +126,9 @@
 //! |---|---|---|---|---|---|---|
 //! | PI0.5 (f32 stats, adaptive norms) | 10000 of 10000 (no collapse observed) | 0 | 0 of 1000 | 2.88e-3 / 4.68e-3 / 5.91e-3 | 14.47 | 11.51 |
 //! | PI0 (f32 stats) | 10000 of 10000 (no collapse observed) | 0 | 0 of 1000 | 6.77e-3 / 1.24e-2 / 1.89e-2 | 15.86 | 12.65 |
+//!
+//! Rerun of the first command at commit `9641bdd` (after the models' RoPE and gated MLP moved to
+//! `reflex-kernels`): the same rel. err to the last digit, 13.46 / 13.11 ms per chunk.
 //!
 //! ("f32 ms per compared chunk" includes the f32 policy's encodes of that chunk's window
 //! frames.) **No collapse observed** on the real expert either: the bf16 error stays at the
