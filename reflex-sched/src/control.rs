@@ -311,6 +311,16 @@ impl ControlLoop {
         self.metrics.snapshot(self.fault.as_ref())
     }
 
+    /// `(len, capacity)` of the latency and reaction sample vectors (tests of what grows).
+    #[cfg(test)]
+    pub(crate) fn sample_buffers(&self) -> [(usize, usize); 2] {
+        let m = &self.metrics;
+        [
+            (m.latency_ms.len(), m.latency_ms.capacity()),
+            (m.reaction_ms.len(), m.reaction_ms.capacity()),
+        ]
+    }
+
     /// Adds a tracking-error sample (mean squared error over joints) for the most recent
     /// tick; counted only if that tick was an action or stall tick.
     pub fn record_tracking_error(&mut self, mean_sq_error: f64) {

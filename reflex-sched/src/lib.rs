@@ -82,9 +82,11 @@
 //! are exact over the whole run; both vectors are reserved for 1,024 chunks, so a tick
 //! allocates nothing until a run passes 1,024 chunks, after which the tick that records a
 //! chunk may reallocate them (amortised doubling: 8 bytes per chunk, ≈ 1.4 MB a day at one
-//! chunk a second). Stage calls run under `catch_unwind`; errors and panics become
-//! [`SchedError`] values. Shutdown (explicit, on drop, or via [`StopSignal`]) joins each thread
-//! within a timeout and reports a thread stuck in a stage call as detached instead of hanging.
+//! chunk a second; the unit test `metric_samples_grow_per_chunk_within_their_reservation`
+//! checks one sample per chunk and no reallocation over a 6,000-tick run). Stage calls run
+//! under `catch_unwind`; errors and panics become [`SchedError`] values. Shutdown (explicit, on
+//! drop, or via [`StopSignal`]) joins each thread within a timeout and reports a thread stuck in
+//! a stage call as detached instead of hanging.
 //!
 //! ## Time
 //!

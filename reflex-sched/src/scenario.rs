@@ -111,6 +111,16 @@ impl Scenario {
     /// Runs the episode with `policy` (its latency is modelled, or measured and replayed in
     /// simulated time).
     pub fn run_with_policy(&self, policy: Box<dyn Policy>) -> Result<RunOutcome, SchedError> {
+        let mut control = ControlLoop::new(self.control.clone())?;
+        self.run_on(policy, &mut control)
+    }
+
+    /// Runs the episode on a given control loop (left as the run ends it).
+    fn run_on(
+        &self,
+        policy: Box<dyn Policy>,
+        control: &mut ControlLoop,
+    ) -> Result<RunOutcome, SchedError> {
         let clock = MockClock::new();
         let target = self.target()?;
         let mut camera = SimCamera::new(target.clone());
@@ -124,7 +134,6 @@ impl Scenario {
             self.encode_latency,
         )?;
         let mut backend = SimulatedBackend::new(policy, handoff, self.max_frame_age);
-        let mut control = ControlLoop::new(self.control.clone())?;
         let time_constant = Duration::try_from_secs_f64(self.task.time_constant_ms / 1000.0)
             .map_err(|_| SchedError::InvalidConfig {
                 field: "task.time_constant_ms",
@@ -138,12 +147,52 @@ impl Scenario {
         };
         run_control_loop(
             &clock,
-            &mut control,
+            control,
             &mut backend,
             &mut robot,
             Some(&mut perception),
             &opts,
             None,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::Mode;
+    use crate::metrics::SAMPLE_RESERVE;
+
+    /// The crate docs' claim: the metrics' sample vectors grow by at most one entry per
+    /// completed chunk (never per tick) and stay within their reservation for 1,024 chunks, so
+    /// no tick of such a run reallocates them.
+    #[test]
+    fn metric_samples_grow_per_chunk_within_their_reservation() {
+        for mode in [Mode::Sync, Mode::AsyncNaive, Mode::Reflex] {
+            let cfg = ControlConfig::new(mode, 10, 2, Duration::from_millis(20));
+            let mut sc = Scenario::new(cfg.clone(), LatencyDist::jittered_ms(52.0, 20.0));
+            sc.duration = Duration::from_secs(120);
+            let mut control = ControlLoop::new(cfg).unwrap();
+            let [lat0, react0] = control.sample_buffers();
+            assert_eq!((lat0, react0), ((0, SAMPLE_RESERVE), (0, SAMPLE_RESERVE)));
+            let out = sc
+                .run_on(Box::new(sc.oracle_policy().unwrap()), &mut control)
+                .unwrap();
+            let m = &out.metrics;
+            let [lat, react] = control.sample_buffers();
+            assert!(m.ticks > 5_000, "{mode:?}: {} ticks", m.ticks);
+            assert!(
+                m.chunks_completed > 400,
+                "{mode:?}: {} chunks",
+                m.chunks_completed
+            );
+            assert_eq!(lat.0 as u64, m.chunks_completed, "{mode:?}");
+            assert!(react.0 as u64 <= m.chunks_executed, "{mode:?}");
+            assert_eq!(
+                (lat.1, react.1),
+                (SAMPLE_RESERVE, SAMPLE_RESERVE),
+                "{mode:?}"
+            );
+        }
     }
 }
