@@ -21,7 +21,7 @@
 #   BUDGET_S=570      wall-clock budget of this invocation; a step gets min(its timeout, what is left
 #                     minus RESERVE_S=20) and is skipped when that is under MIN_STEP_S=30
 #   REFLEX_RUNS="pi0 pi05 smolvla pi0_n1 pi0_f32"   in this order; the table needs the first three
-#   T_PI0=240 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
+#   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
 #   RX_CHUNKS=20 RX_WARMUP=3 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
 #   LEROBOT_COMPILE_S=240   the compile stage's limit; it runs only if this many seconds (+30) are
@@ -41,7 +41,7 @@ MIN_STEP_S=${MIN_STEP_S:-30}
 GPU_INDEX=${GPU_INDEX:-0}
 MEM_POLL_MS=${MEM_POLL_MS:-200}
 REFLEX_RUNS=${REFLEX_RUNS:-"pi0 pi05 smolvla pi0_n1 pi0_f32"}
-T_PI0=${T_PI0:-240}
+T_PI0=${T_PI0:-300}
 T_PI05=${T_PI05:-150}
 T_SMOLVLA=${T_SMOLVLA:-150}
 T_PI0_N1=${T_PI0_N1:-120}
@@ -297,7 +297,8 @@ for f in "$OUT"/*.err; do
     [ -s "$f" ] || continue
     n=$(basename "$f" .err)
     awk -F"\t" -v n="$n" '$1==n && $2=="ok" {f=1} END {exit !f}' "$STATUS" && continue
-    echo "-- $n.err (last lines)"; tail -n 6 "$f"
+    echo "-- $n.err (first error, last lines)"
+    { grep -m1 -A2 -E "panicked at|^Traceback|^error|Error:" "$f"; echo "  ..."; tail -n 3 "$f"; } | tr '\r' '\n' | cut -c1-300 | tail -n 12
 done
 if [ -f "$OUT/kernel_selftest.txt" ]; then
     echo "-- kernel_selftest:"; grep -E "checks|FAIL|fail|PANIC|panick" "$OUT/kernel_selftest.txt" | grep -v "| pass |" | tail -n 8
