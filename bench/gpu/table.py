@@ -196,8 +196,9 @@ def reflex_rows(run, rep, mem, note=""):
             {
                 "impl": str(r.get("strategy")),
                 "src": f"reflex_{run}.json inference (N={rep.get('window')})",
-                "chunk_p50": add(pct(obs, "p50"), pct(act, "p50")),
-                "chunk_p95": add(pct(obs, "p95"), pct(act, "p95")),
+                # a per-chunk (observe + act) Percentiles, should the JSON carry one, else the sums
+                "chunk_p50": pct(r.get("chunk_ms"), "p50") if isinstance(r.get("chunk_ms"), dict) else add(pct(obs, "p50"), pct(act, "p50")),
+                "chunk_p95": pct(r.get("chunk_ms"), "p95") if isinstance(r.get("chunk_ms"), dict) else add(pct(obs, "p95"), pct(act, "p95")),
                 "act_p50": pct(act, "p50"),
                 "act_p95": pct(act, "p95"),
                 "obs_p50": pct(obs, "p50"),
@@ -474,7 +475,8 @@ def main(argv):
     w("  bench's inference table: each chunk is one new frame observed, then one `act`. The JSON holds")
     w("  percentiles, not the samples, so these are sums of percentiles (the p95 sum bounds the p95 of the")
     w("  sum from above when the two are positively correlated). Reflex encodes the new frame in `observe`;")
-    w("  Standard re-encodes the whole window in `act`. **act** alone is shown too.")
+    w("  Standard re-encodes the whole window in `act`. **act** alone is shown too. (A `chunk_ms` Percentiles")
+    w("  in an inference row, if the bench ever writes one, is used instead of the sums.)")
     w("- **LeRobot chunk** = one `sample_actions` (vision + prefill + 10 flow steps), CUDA events; its")
     w("  prefix / denoise split (p50s) comes from events around each `denoise_step` (separate chunks).")
     w("- **prefix / denoise** of Reflex, Standard, NaiveCache: means from `act_stages_ms` (each stage waited")
