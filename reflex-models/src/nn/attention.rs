@@ -1,74 +1,17 @@
-//! The one attention function every model in this crate calls (so that `reflex-kernels` can
-//! replace it on CUDA in one place). Masks come in burn's convention (`true` = masked out), as
-//! `reflex_cache::mask_tensor` — the one place the convention flips — produces them.
+//! The attention of the prefix encodes, SigLIP and the joint form: reflex-kernels' reference
+//! (scaled dot-product with grouped K/V heads, f32 softmax, masked scores set to
+//! [`MASK_VALUE`]), the single copy of these ops. Masks come in burn's convention (`true` = masked out), as
+//! `reflex_cache::mask_tensor` — the one place the convention flips — produces them. The
+//! denoising loop's dynamic queries call `reflex_kernels::dynamic_attention` instead: the same
+//! ops on CPU, the fused flash-decoding kernel on CUDA.
 
-use burn::prelude::*;
-use burn::tensor::DType;
-use burn::tensor::activation::softmax;
-
-/// Fill value of masked scores, as LeRobot's PI0/PI0.5 use (`-2.3819763e38`): finite, so a row
-/// with no visible key degrades to uniform attention instead of NaN.
-pub const MASK_VALUE: f32 = -2.381_976_3e38;
-
-/// Scaled dot-product attention with grouped K/V heads.
-///
-/// `scores = q·kᵀ · head_dim^-0.5` in the activation dtype, then a float32 softmax (masked scores
-/// set to [`MASK_VALUE`]), the probabilities cast back to the activation dtype, times `v`.
-/// K/V heads are expanded to the query head count: query head `h` uses KV head
-/// `h / (H / KV)` (GQA; `KV = 1` is multi-query attention).
-///
-/// # Shapes
-/// - `q`: `[B, Tq, H, hd]`
-/// - `k`, `v`: `[B, Tk, KV, hd]`, `H` a multiple of `KV`
-/// - `masked`: `[B or 1, 1, Tq, Tk]`, burn's convention **`true` = masked out** (what
-///   `reflex_cache::mask_tensor` returns); `None` = every key
-/// - output: `[B, Tq, H, hd]`
-///
-/// # Panics
-/// On inconsistent shapes (internal callers validate user inputs before).
-pub fn attention(
-    q: Tensor<4>,
-    k: Tensor<4>,
-    v: Tensor<4>,
-    masked: Option<&Tensor<4, Bool>>,
-) -> Tensor<4> {
-    let [b, tq, h, hd] = q.dims();
-    let [_, tk, kvh, _] = k.dims();
-    assert!(
-        kvh > 0 && h.is_multiple_of(kvh),
-        "query heads {h} not a multiple of kv heads {kvh}"
-    );
-    let dtype = q.dtype();
-    let group = h / kvh;
-    let expand = |x: Tensor<4>| -> Tensor<4> {
-        if group == 1 {
-            x
-        } else {
-            x.unsqueeze_dim::<5>(3)
-                .expand([b, tk, kvh, group, hd])
-                .reshape([b, tk, h, hd])
-        }
-    };
-    let q = q.swap_dims(1, 2); // [B, H, Tq, hd]
-    let k = expand(k).swap_dims(1, 2); // [B, H, Tk, hd]
-    let v = expand(v).swap_dims(1, 2);
-    let scale = (hd as f64).powf(-0.5);
-    let scores = q
-        .matmul(k.swap_dims(2, 3))
-        .mul_scalar(scale)
-        .cast(DType::F32);
-    let scores = match masked {
-        Some(m) => scores.mask_fill(m.clone().expand([b, h, tq, tk]), MASK_VALUE),
-        None => scores,
-    };
-    let probs = softmax(scores, 3).cast(dtype);
-    probs.matmul(v).swap_dims(1, 2)
-}
+pub use reflex_kernels::reference::{MASK_VALUE, attention};
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::testing::{devices, max_abs_diff, seeded};
+    use burn::prelude::*;
     use burn::tensor::TensorData;
 
     /// f64 reference: per query head, softmax over allowed keys.

@@ -2,7 +2,7 @@
 
 use burn::prelude::*;
 use burn::tensor::{DType, Int, TensorData};
-use reflex_kernels::rope;
+use reflex_kernels::{dynamic_attention, rope};
 
 use super::context::{Context, LayerKv, SegmentKv};
 use super::head::Suffix;
@@ -384,7 +384,7 @@ impl PiModel {
 /// The attention of the expert's suffix in layer `layer`, given its rotated queries
 /// `[S, H, hd]`, rotated keys and values `[S, kvh, hd]`; returns `[S, H, hd]`. Implementations
 /// attend the valid context keys and the suffix by the model's [`reflex_cache::SuffixRule`],
-/// through [`attention`].
+/// through [`dynamic_attention`] ([`attention`]'s ops on CPU, the fused kernel on CUDA).
 pub trait SuffixAttention {
     /// Attends for one layer.
     fn attend(
@@ -432,12 +432,12 @@ impl SuffixAttention for ConcatAttention<'_> {
             })?;
         let k = Tensor::cat(vec![ctx.k.clone(), k], 0);
         let v = Tensor::cat(vec![ctx.v.clone(), v], 0);
-        Ok(attention(
+        Ok(dynamic_attention(
             q.unsqueeze_dim(0),
             k.unsqueeze_dim(0),
             v.unsqueeze_dim(0),
             Some(&self.mask),
-        )
+        )?
         .squeeze_dim::<3>(0))
     }
 }

@@ -4,14 +4,13 @@
 use burn::prelude::*;
 use burn::tensor::DType;
 use reflex_cache::{SuffixRule, mask_tensor};
-use reflex_kernels::rope;
+use reflex_kernels::{dynamic_attention, rope};
 
 use super::forward::shape_err;
 use super::masks::{cross_mask, suffix_rule};
 use super::model::SmolVlaModel;
 use crate::config::ExpertLayerKind;
 use crate::error::{ModelError, Result};
-use crate::nn::attention::attention;
 use crate::pi0::{ConcatAttention, Context, LayerKv, SuffixAttention};
 
 /// The cross layers' keys and values for one context: per expert layer `l` that cross-attends,
@@ -208,12 +207,12 @@ impl SmolVlaModel {
                         .forward(h)
                         .reshape([chunk, heads, hd]);
                     let q = rope(q, &cos0, &sin0)?;
-                    attention(
+                    dynamic_attention(
                         q.unsqueeze_dim(0),
                         kv.k.clone().unsqueeze_dim(0),
                         kv.v.clone().unsqueeze_dim(0),
                         Some(&cross.mask),
-                    )
+                    )?
                     .squeeze_dim::<3>(0)
                 }
             };

@@ -15,7 +15,6 @@ use super::error::StreamError;
 use super::report::{ActTiming, Chunk, MemoryReport, Observed, PolicyStats};
 use super::window::{Frame, StoredFrame, causal_drift};
 use super::{ModelGeometry, Strategy, StreamConfig, StreamingModel};
-use crate::nn::attention::attention;
 use crate::pi0::{Context, LayerKv, Noise, SuffixAttention, euler_times};
 
 /// Locks a mutex, recovering from poisoning: every critical section below only calls fallible
@@ -629,12 +628,12 @@ impl SuffixAttention for MergedAttention<'_> {
             }
             st.cache.merged_kv(layer)?
         };
-        Ok(attention(
+        Ok(reflex_kernels::dynamic_attention(
             q.unsqueeze_dim(0),
             mk.unsqueeze_dim(0),
             mv.unsqueeze_dim(0),
             Some(&self.mask),
-        )
+        )?
         .squeeze_dim::<3>(0))
     }
 }
