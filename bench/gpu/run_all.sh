@@ -5,6 +5,7 @@
 #   bash bench/gpu/run_all.sh [STAGE ...]   STAGE: kernels reflex lerobot compile table (default: all)
 #
 #   kernels  kernel-selftest --quick, kernel-bench, kernels_torch.py, combine.py -> kernels.md
+#   selftest reflex selftest --device cuda: tiny PI0/PI0.5/SmolVLA, then full-size PI0, vs the CPU oracle
 #   reflex   reflex bench --random pi0 (N=10, sweep 1,10), pi05, smolvla (N=1), then pi0_n1, pi0_f32
 #   lerobot  lerobot_peer.py eager bf16: pi0, pi05, smolvla, pi0_n10 (20 images + 480 text tokens), one process each
 #   compile  lerobot_peer.py torch.compile (reduce-overhead) of pi0, only if LEROBOT_COMPILE_S fits
@@ -26,6 +27,7 @@
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
 #   LEROBOT_COMPILE_S=240   the compile stage's limit; it runs only if this many seconds (+30) are
 #                           left of the budget; 0 turns it off
+#   T_SELFTEST_FULL=180   reflex selftest of full-size PI0 (the selftest stage)
 #   T_SELFTEST=120 T_KBENCH=150 T_KTORCH=90 KBENCH_ARGS=""   the kernels stage
 #   BIN=/tmp/reflex-bin  STASH=.gpu-out (empty: no copy)  GPU_INDEX=0  MEM_POLL_MS=200
 set -u
@@ -57,6 +59,7 @@ LEROBOT_SPLIT=${LEROBOT_SPLIT:-10}
 T_LEROBOT=${T_LEROBOT:-180}
 LEROBOT_COMPILE_S=${LEROBOT_COMPILE_S:-240}
 T_SELFTEST=${T_SELFTEST:-120}
+T_SELFTEST_FULL=${T_SELFTEST_FULL:-180}
 T_KBENCH=${T_KBENCH:-150}
 T_KTORCH=${T_KTORCH:-90}
 KBENCH_ARGS=${KBENCH_ARGS:-}
@@ -66,7 +69,7 @@ mkdir -p "$OUT" || exit 1
 STATUS=$OUT/status.tsv
 [ -f "$STATUS" ] || printf 'step\tstatus\trc\twall_s\ttimeout_s\tgpu_mem_peak_mib\tgpu_mem_base_mib\n' > "$STATUS"
 
-stages=${*:-kernels reflex lerobot compile table}
+stages=${*:-kernels selftest reflex lerobot compile table}
 log() { echo "[run_all $(( $(date +%s) - START ))s] $*" | tee -a "$OUT/run_all.log"; }
 left() { echo $(( BUDGET_S - ($(date +%s) - START) )); }
 # allot WANT: seconds a step may run (min of WANT and what is left of the budget), 0 to skip it.
@@ -200,7 +203,9 @@ stage_reflex() {
             smolvla) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1" ;;
             pi0_n1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
             pi0_f32) want=$T_PI0_F32; args="--random pi0 --dtype f32 --window 1 --windows 1" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32)"; continue ;;
+            # The same as pi0_n1 with reflex-kernels' plain burn ops: fused vs unfused.
+            pi0_unfused) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --unfused" ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi
@@ -212,6 +217,24 @@ stage_reflex() {
     # cubecl's autotune cache (target/environment under the repo root): its size says whether
     # later runs could reuse it.
     [ -d target/environment ] && du -sh target/environment > "$OUT/cubecl_cache.txt" 2>&1
+    stash
+}
+
+# reflex selftest: seeded random-weight models on the GPU (fused kernels, f32 and bf16) against
+# the CPU f32 oracle: the tiny ones, then full-size PI0 (its CPU oracle takes a while).
+stage_selftest() {
+    local t
+    if [ ! -x "$BIN/reflex" ]; then skip selftest_tiny "no $BIN/reflex"; return 0; fi
+    t=$(allot "$T_SELFTEST")
+    if [ "$t" = 0 ]; then skip selftest_tiny budget; else
+        step selftest_tiny "$t" "$BIN/reflex" selftest --device cuda \
+            --archs tiny-pi0,tiny-pi05,tiny-smolvla --json "$OUT/selftest_tiny.json"
+    fi
+    t=$(allot "$T_SELFTEST_FULL")
+    if [ "$t" = 0 ]; then skip selftest_pi0 budget; else
+        step selftest_pi0 "$t" "$BIN/reflex" selftest --device cuda --archs pi0 \
+            --text-tokens 48 --json "$OUT/selftest_pi0.json"
+    fi
     stash
 }
 
@@ -283,8 +306,8 @@ gpu_info
 [ -x "$BIN/reflex" ] && ldd "$BIN/reflex" > "$OUT/ldd_reflex.txt" 2>&1
 for s in $stages; do
     case $s in
-        kernels|reflex|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
-        *) log "unknown stage '$s' (kernels reflex lerobot compile table)" ;;
+        kernels|selftest|reflex|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
+        *) log "unknown stage '$s' (kernels selftest reflex lerobot compile table)" ;;
     esac
 done
 stash
@@ -304,5 +327,6 @@ if [ -f "$OUT/kernel_selftest.txt" ]; then
     echo "-- kernel_selftest:"; grep -E "checks|FAIL|fail|PANIC|panick" "$OUT/kernel_selftest.txt" | grep -v "| pass |" | tail -n 8
 fi
 [ -s "$OUT/kernels.md" ] && { echo "-- kernels.md:"; cat "$OUT/kernels.md"; }
+for f in "$OUT"/selftest_tiny.txt "$OUT"/selftest_pi0.txt; do [ -s "$f" ] && grep "^|" "$f"; done
 [ -s "$OUT/table.md" ] && { echo; cat "$OUT/table.md"; }
 log "done in $(( $(date +%s) - START ))s"

@@ -207,6 +207,7 @@ pub(crate) struct Lockstep<M: StreamingModel> {
     act_ms: Vec<Vec<f64>>,
     act_stages: Vec<Vec<ActTiming>>,
     observe_ms: Vec<Vec<f64>>,
+    chunk_ms: Vec<Vec<f64>>,
     sq_diff: Vec<f64>,
     max_abs_diff: Vec<f64>,
     bitwise_equal: Vec<bool>,
@@ -235,6 +236,7 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
             act_ms: vec![Vec::new(); n],
             act_stages: vec![Vec::new(); n],
             observe_ms: vec![Vec::new(); n],
+            chunk_ms: vec![Vec::new(); n],
             sq_diff: vec![0.0; n],
             max_abs_diff: vec![0.0; n],
             bitwise_equal: vec![true; n],
@@ -255,14 +257,18 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
     ) -> Result<()> {
         let mut oracle: Option<Vec<f32>> = None;
         for (i, p) in self.policies.iter().enumerate() {
+            let start = std::time::Instant::now();
             let observed = p.observe(Frame::new(inputs.clone(), label))?;
             let chunk = p.act(state, noise.clone())?;
+            let timing = chunk.timing;
+            let actions = host(chunk.actions)?;
+            let chunk_ms = start.elapsed().as_secs_f64() * 1e3;
             if measured {
                 self.observe_ms[i].push(observed.time.as_secs_f64() * 1e3);
-                self.act_ms[i].push(chunk.timing.total.as_secs_f64() * 1e3);
-                self.act_stages[i].push(chunk.timing);
+                self.act_ms[i].push(timing.total.as_secs_f64() * 1e3);
+                self.act_stages[i].push(timing);
+                self.chunk_ms[i].push(chunk_ms);
             }
-            let actions = host(chunk.actions)?;
             let Some(reference) = &oracle else {
                 oracle = Some(actions);
                 continue;
@@ -278,6 +284,12 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
         self.values += oracle.map_or(0, |o| o.len());
         self.steps += 1;
         Ok(())
+    }
+
+    /// Policy `i`'s measured chunks, frame to actions on the host (`observe` + `act` + the
+    /// read-back), ms.
+    pub(crate) fn chunk_percentiles(&self, i: usize) -> Option<Percentiles> {
+        Percentiles::from_samples(&self.chunk_ms[i])
     }
 
     /// The mean stage split of policy `i`'s measured `act` calls.

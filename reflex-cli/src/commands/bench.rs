@@ -108,6 +108,9 @@ pub struct InferenceRow {
     pub act_ms: Option<Percentiles>,
     /// `observe` latency, ms.
     pub observe_ms: Option<Percentiles>,
+    /// A whole chunk: the new frame's `observe`, `act` and the actions read back to the host,
+    /// ms (what a robot waits for when nothing overlaps).
+    pub chunk_ms: Option<Percentiles>,
     /// Where `act`'s time goes (means over the measured chunks).
     pub act_stages_ms: StageMs,
     /// VLM frame encodes per chunk.
@@ -298,6 +301,7 @@ fn go<M: StreamingModel + 'static>(
             strategy: p.strategy(),
             act_ms: lock.act_percentiles(i),
             observe_ms: lock.observe_percentiles(i),
+            chunk_ms: lock.chunk_percentiles(i),
             act_stages_ms: lock.act_stages(i).into(),
             encodes_per_chunk: lock.encodes_per_chunk(i),
             cache_bytes: p.memory_report().total_bytes,
@@ -438,15 +442,16 @@ pub fn markdown(r: &BenchReport) -> String {
     );
     let _ = writeln!(
         t,
-        "| strategy | act p50 / p95 (ms) | act split: prefill / merge / prepare / denoise (mean ms) | observe p50 / p95 (ms) | frame encodes / chunk | cache memory | MSE vs oracle | max abs vs oracle |"
+        "| strategy | chunk p50 / p95 (ms) | act p50 / p95 (ms) | act split: prefill / merge / prepare / denoise (mean ms) | observe p50 / p95 (ms) | frame encodes / chunk | cache memory | MSE vs oracle | max abs vs oracle |"
     );
-    let _ = writeln!(t, "|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(t, "|---|---|---|---|---|---|---|---|---|");
     for row in &r.inference {
         let st = &row.act_stages_ms;
         let _ = writeln!(
             t,
-            "| {:?} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {} | {:.2} | {} | {:.3e} | {:.3e} |",
+            "| {:?} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {} | {:.2} | {} | {:.3e} | {:.3e} |",
             row.strategy,
+            p50_p95(&row.chunk_ms),
             p50_p95(&row.act_ms),
             st.prefill,
             st.merge,
