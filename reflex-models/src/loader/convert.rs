@@ -75,6 +75,20 @@ pub fn convert(bytes: Vec<u8>, from: Dtype, to: DType) -> Vec<u8> {
     encode(&decode(&bytes, from), to)
 }
 
+/// `Ok` when a model can compute in `dtype` on `device` (f32, bf16 or f16, supported there).
+///
+/// # Errors
+/// [`ModelError::Config`] naming the dtype.
+pub fn check_dtype(device: &Device, dtype: DType) -> Result<()> {
+    if is_float_target(dtype) && device.supports_dtype(dtype) {
+        Ok(())
+    } else {
+        Err(ModelError::Config(format!(
+            "compute dtype {dtype:?} is not available on this device"
+        )))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -91,19 +105,5 @@ mod tests {
             assert!((v - w).abs() <= v.abs() * 2f32.powi(-8), "{v} vs {w}");
         }
         assert_eq!(convert(bytes.clone(), Dtype::F32, DType::F32), bytes);
-    }
-}
-
-/// `Ok` when a model can compute in `dtype` on `device` (f32, bf16 or f16, supported there).
-///
-/// # Errors
-/// [`ModelError::Config`] naming the dtype.
-pub fn check_dtype(device: &Device, dtype: DType) -> Result<()> {
-    if is_float_target(dtype) && device.supports_dtype(dtype) {
-        Ok(())
-    } else {
-        Err(ModelError::Config(format!(
-            "compute dtype {dtype:?} is not available on this device"
-        )))
     }
 }
