@@ -48,9 +48,25 @@
 //! | `merge_gather` 4×560 rows | 4.6 MB | 1.5 µs | one launch per layer vs per run (2 here): slice, 8 RoPE ops, 2 assigns |
 //! | `dynamic_attention` 5651 keys | 5.8 MB, 2.4 GFLOP | 3 µs (tensor cores), 36 µs (FFMA) | FFMA-bound (no tensor cores yet): ~2-3× the FFMA floor |
 //!
-//! The measured table (card, date, fused vs separate burn ops vs PyTorch) comes from
-//! `sh bench/gpu/run_kernels.sh` on the device (see the crate README); phase A could not get a
-//! device, so it is pending.
+//! ## Measured (H100 80GB HBM3, 2026-12-12, bf16; `bench/gpu/RESULTS.md` has the full table)
+//!
+//! `kernel-selftest --quick`: 68 checks, 0 failed. Median µs per call, host launch included,
+//! fused / separate burn ops / torch eager (torch's own fused op where it has one):
+//!
+//! | kernel | shape | fused | burn ops | torch eager (fused op) |
+//! |---|---|---|---|---|
+//! | `rms_norm` | `[816, 2048]` | 19.9 | 156.0 | 99.8 (12.9) |
+//! | `fused_adaptive_norm` | `[1, 51, 1024]`, cond 1024 | 38.9 | 242.9 | 172.7 |
+//! | `glu` (GeGLU) | `[560, 16384]` | 30.8 | 347.3 | 111.1 |
+//! | `rope` | q `[51, 8, 256]` view | 20.4 | 121.4 | 104.8 |
+//! | `merge_gather` | 4×560 rows, 2 runs | 27.0 | 301.7 | 156.8 |
+//! | `dynamic_attention` | 51 queries × 5651 keys | 355.7 | 2189.6 | 309.2 (593.9) |
+//!
+//! The small kernels sit at a ~20 µs host floor (the memory traffic is well under 1 µs): what
+//! is left to win there is launch count, i.e. graph capture. Wired into the models (norms, GLU,
+//! residual, RoPE, dynamic attention), they make full-size Pi0's denoising loop 2.65× faster
+//! than the plain burn ops on the same card (99.8 vs 264.4 ms for 10 steps). Measured with
+//! `bash bench/gpu/run_all.sh kernels` (see `bench/gpu/README.md`).
 
 mod attention;
 mod error;
