@@ -279,3 +279,50 @@ fn an_openpi_export_directory_converts_and_gives_the_lerobot_actions() {
         assert_eq!(actions(&openpi), actions(&lerobot), "{model}");
     }
 }
+
+#[test]
+fn pack_fused_writes_one_gate_up_per_mlp_and_reloads_bitwise() {
+    let tmp = tempfile::tempdir().unwrap();
+    for model in ["pi0", "pi05", "smolvla"] {
+        let src = lerobot_checkpoint(model, &tmp.path().join(format!("{model}-src")));
+        let dst = tmp.path().join(format!("{model}-packed"));
+        let r = convert(&src, &dst, &["--pack-fused", "--json"]);
+        assert_eq!(r.exit, Exit::Ok, "{model}: {}", r.all());
+        let before = tensors(&src);
+        let after = tensors(&dst);
+        let gates: Vec<&String> = before
+            .keys()
+            .filter(|k| k.ends_with("mlp.gate_proj.weight"))
+            .collect();
+        assert!(!gates.is_empty(), "{model}");
+        assert!(
+            after
+                .keys()
+                .all(|k| !k.ends_with("mlp.gate_proj.weight") && !k.ends_with("mlp.up_proj.weight")),
+            "{model}: unpacked projections left"
+        );
+        let packed: Vec<&String> = after
+            .keys()
+            .filter(|k| k.ends_with("mlp.gate_up_proj.weight"))
+            .collect();
+        assert_eq!(
+            packed.len(),
+            gates.len(),
+            "{model}: one packed tensor per MLP"
+        );
+        // Gate rows first, then up, unchanged (f32).
+        let gate = &before[gates[0]];
+        let up = &before[&gates[0].replace("gate_proj", "up_proj")];
+        let both = &after[&gates[0]
+            .strip_prefix("model.")
+            .unwrap_or(gates[0])
+            .replace("gate_proj", "gate_up_proj")];
+        assert_eq!(both.shape, [2 * gate.shape[0], gate.shape[1]]);
+        assert_eq!(both.bytes, [gate.bytes.clone(), up.bytes.clone()].concat());
+        assert_eq!(
+            actions(&dst),
+            actions(&src),
+            "{model}: bitwise after packing"
+        );
+    }
+}

@@ -24,7 +24,8 @@ use std::path::{Path, PathBuf};
 use burn::prelude::*;
 use clap::Args;
 use reflex_models::loader::convert::convert as convert_bytes;
-use reflex_models::loader::{SafetensorsFile, canonical_key};
+use reflex_models::loader::{SafetensorsFile, TensorEntry, canonical_key};
+use reflex_models::nn::decoder::PACKED_GATE_UP;
 use reflex_models::{LeRobotPiConfig, pi0, smolvla};
 use serde::Serialize;
 
@@ -55,6 +56,11 @@ pub struct ConvertArgs {
     /// Replace an existing output directory (only once the new one is complete).
     #[arg(long)]
     pub force: bool,
+    /// Pre-pack every gated MLP's gate and up projections into one `…mlp.gate_up_proj.weight`
+    /// (`[2·M, d]`, gate rows first), the layout the fused CUDA path multiplies with; the CPU
+    /// loads its two halves as views, with bitwise the same results.
+    #[arg(long)]
+    pub pack_fused: bool,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -188,6 +194,48 @@ pub fn run(args: &ConvertArgs, io: &mut Io<'_>) -> Result<()> {
     }
 }
 
+/// Output key → (shape, the source entries whose rows it concatenates): every tensor under its
+/// canonical key, except that with `pack` each `…mlp.gate_proj.weight` with a same-shaped
+/// `…mlp.up_proj.weight` becomes one `…mlp.gate_up_proj.weight`.
+fn tensor_sources(
+    file: &SafetensorsFile,
+    pack: bool,
+) -> BTreeMap<String, (Vec<usize>, Vec<TensorEntry>)> {
+    let by_key: BTreeMap<String, &TensorEntry> = file
+        .entries()
+        .iter()
+        .map(|(k, e)| (canonical_key(k), e))
+        .collect();
+    let mut out = BTreeMap::new();
+    for (key, e) in &by_key {
+        let pair = pack
+            .then(|| key.strip_suffix("mlp.gate_proj.weight"))
+            .flatten()
+            .and_then(|stem| {
+                let up = by_key.get(&format!("{stem}mlp.up_proj.weight"))?;
+                (up.shape == e.shape && e.shape.len() == 2).then_some((stem, *up))
+            });
+        if let Some((stem, up)) = pair {
+            let shape = vec![2 * e.shape[0], e.shape[1]];
+            out.insert(
+                format!("{stem}mlp.{PACKED_GATE_UP}.weight"),
+                (shape, vec![(*e).clone(), up.clone()]),
+            );
+            continue;
+        }
+        let packed_up = pack
+            && key.strip_suffix("mlp.up_proj.weight").is_some_and(|stem| {
+                by_key
+                    .get(&format!("{stem}mlp.gate_proj.weight"))
+                    .is_some_and(|g| g.shape == e.shape && e.shape.len() == 2)
+            });
+        if !packed_up {
+            out.insert(key.clone(), (e.shape.clone(), vec![(*e).clone()]));
+        }
+    }
+    out
+}
+
 fn same_path(a: &Path, b: &Path) -> bool {
     match (a.canonicalize(), b.canonicalize()) {
         (Ok(x), Ok(y)) => x == y,
@@ -256,6 +304,7 @@ fn reflex_config(
         "dtype": args.dtype.name(),
         "norms_dtype": "f32",
         "key_mapping": KEY_MAPPING,
+        "packed": if args.pack_fused { serde_json::json!(["gate_up_proj"]) } else { serde_json::json!([]) },
         "created_by": format!("reflex-cli {}", env!("CARGO_PKG_VERSION")),
         "source": {
             "path": src.dir.canonicalize().unwrap_or_else(|_| src.dir.clone()),
@@ -300,24 +349,25 @@ fn write_all(
 ) -> Result<ConvertReport> {
     let file = SafetensorsFile::open(&src.weights()).map_err(|e| load_error(&src.dir, e))?;
     let mut plan = BTreeMap::new();
-    let mut from = BTreeMap::new();
-    let mut parameters = 0u64;
     let mut kept_f32 = 0;
-    for (k, e) in file.entries() {
-        let key = canonical_key(k);
-        let dtype = storage_dtype(&key, args.dtype);
+    let sources = tensor_sources(&file, args.pack_fused);
+    let parameters: u64 = file
+        .entries()
+        .values()
+        .map(|e| e.shape.iter().map(|&d| d as u64).product::<u64>())
+        .sum();
+    for (key, (shape, _)) in &sources {
+        let dtype = storage_dtype(key, args.dtype);
         if dtype != args.dtype.safetensors() {
             kept_f32 += 1;
         }
-        parameters += e.shape.iter().map(|&d| d as u64).product::<u64>();
         plan.insert(
             key.clone(),
             PlannedTensor {
                 dtype,
-                shape: e.shape.clone(),
+                shape: shape.clone(),
             },
         );
-        from.insert(key, e.clone());
     }
     let total: u64 = plan.values().map(|t| t.nbytes() as u64).sum();
     let metadata = BTreeMap::from([
@@ -332,11 +382,14 @@ fn write_all(
     let mut progress = Progress::new(io, "writing", total, Unit::Bytes);
     let mut done = 0u64;
     for (key, t) in &plan {
-        let entry = &from[key];
-        let bytes = file.read(entry).map_err(|e| load_error(&src.dir, e))?;
         let target = reflex_models::loader::convert::burn_dtype(t.dtype)
             .ok_or_else(|| CliError::bad(key.clone(), "unsupported target dtype"))?;
-        let out = convert_bytes(bytes, entry.dtype, target);
+        // Packed: the row-major parts one after the other are the concatenation along rows.
+        let mut out = Vec::new();
+        for entry in &sources[key].1 {
+            let bytes = file.read(entry).map_err(|e| load_error(&src.dir, e))?;
+            out.extend(convert_bytes(bytes, entry.dtype, target));
+        }
         writer.write(key, &out)?;
         done += out.len() as u64;
         progress.set(io, done, "");

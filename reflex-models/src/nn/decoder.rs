@@ -209,6 +209,9 @@ impl AttentionProj {
     }
 }
 
+/// The key of a pre-packed gate/up projection (`reflex convert --pack-fused`).
+pub const PACKED_GATE_UP: &str = "gate_up_proj";
+
 /// Gated MLP `down(act(gate(h)) ⊙ up(h))` (GeGLU for Gemma, SwiGLU for Llama).
 #[derive(Module, Debug)]
 pub struct GatedMlp {
@@ -222,9 +225,33 @@ pub struct GatedMlp {
 impl GatedMlp {
     /// Loads `gate_proj`, `up_proj`, `down_proj` (no biases) under `vb`; gate/up are packed when
     /// `vb`'s device runs fused kernels ([`reflex_kernels::set_fused`] decides, at load).
+    ///
+    /// A checkpoint that `reflex convert --pack-fused` wrote holds one `gate_up_proj` instead
+    /// (`[2·mlp_dim, d_model]`, gate rows first): its two halves are the same strided views of
+    /// the same values, so the result is bitwise the unpacked checkpoint's.
     pub fn load(vb: &VarBuilder, d_model: usize, mlp_dim: usize, activation: Activation) -> Self {
-        let gate = vb.linear("gate_proj", d_model, mlp_dim, false);
-        let up = vb.linear("up_proj", d_model, mlp_dim, false);
+        let (gate, up) = if vb.contains(&format!("{PACKED_GATE_UP}.weight")) {
+            let w = vb
+                .linear(PACKED_GATE_UP, d_model, 2 * mlp_dim, false)
+                .weight
+                .val();
+            // A misshaped tensor came back as a recorded placeholder: loading fails anyway.
+            let whole = w.dims() != [d_model, 2 * mlp_dim];
+            let half = |i: usize| Linear {
+                weight: burn::module::Param::from_tensor(if whole {
+                    w.clone()
+                } else {
+                    w.clone().narrow(1, i * mlp_dim, mlp_dim)
+                }),
+                bias: None,
+            };
+            (half(0), half(1))
+        } else {
+            (
+                vb.linear("gate_proj", d_model, mlp_dim, false),
+                vb.linear("up_proj", d_model, mlp_dim, false),
+            )
+        };
         let act = activation.glu();
         let gate_up = PackedGateUp::new(gate.clone(), up.clone(), act).unwrap_or_else(|_| {
             // A placeholder after a recorded load problem (a missing tensor): loading fails anyway.
