@@ -42,6 +42,31 @@ impl LayerBuffers {
     }
 }
 
+/// Bytes a tensor holds, read from the tensor itself: its shape's element count × its dtype's
+/// size.
+fn tensor_bytes(t: &Tensor<3>) -> usize {
+    t.shape().num_elements() * t.dtype().size()
+}
+
+/// Bytes of the buffers a [`KvCache`] owns, per region, **measured** from the tensors it holds
+/// (every layer's K and V; [`KvCache::allocated_bytes`]), not computed from the layout.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+pub struct CacheBytes {
+    /// The K and V rings of every layer (`N·F` rows each).
+    pub ring: usize,
+    /// The pinned prefix's K and V of every layer (`L` rows each).
+    pub pinned: usize,
+    /// The merged K and V buffers of every layer (`L + N·F + S` rows each).
+    pub merged: usize,
+}
+
+impl CacheBytes {
+    /// `ring + pinned + merged`.
+    pub fn total(&self) -> usize {
+        self.ring + self.pinned + self.merged
+    }
+}
+
 /// Writes `values` into rows `rows` of `buffer`, in place when `buffer` is uniquely owned.
 fn write_rows(buffer: &mut Tensor<3>, rows: Range<usize>, values: Tensor<3>) {
     buffer.inplace(|b| b.slice_assign([rows], values));
@@ -209,6 +234,21 @@ impl KvCache {
         self.layers
             .iter()
             .all(|l| l.all().iter().all(|t| t.can_mut()))
+    }
+
+    /// Bytes of every buffer the cache owns, per region, summed over the layers from each
+    /// tensor's own shape and dtype (`dims` product × dtype size), so a buffer that was replaced
+    /// by one of another size or dtype shows up here. Constant after [`new`](Self::new): the
+    /// buffers are only ever written in place. Views handed out are not counted (they share a
+    /// buffer); host-side bookkeeping is not counted.
+    pub fn allocated_bytes(&self) -> CacheBytes {
+        self.layers
+            .iter()
+            .fold(CacheBytes::default(), |acc, l| CacheBytes {
+                ring: acc.ring + tensor_bytes(&l.ring_k) + tensor_bytes(&l.ring_v),
+                pinned: acc.pinned + tensor_bytes(&l.prefix_k) + tensor_bytes(&l.prefix_v),
+                merged: acc.merged + tensor_bytes(&l.merged_k) + tensor_bytes(&l.merged_v),
+            })
     }
 
     fn check_layer(&self, layer: usize) -> Result<(), CacheError> {
@@ -926,6 +966,61 @@ mod tests {
                 assert!(!c.buffers_exclusive());
                 drop(view);
                 assert!(c.buffers_exclusive());
+            }
+        }
+    }
+
+    #[test]
+    fn allocated_bytes_are_measured_and_constant() {
+        for device in devices() {
+            // burn-ndarray has no bf16.
+            let other = if device == Device::flex() {
+                (DType::BF16, 2)
+            } else {
+                (DType::F64, 8)
+            };
+            for (dtype, size) in [(DType::F32, 4), other] {
+                let (l, f, n, s, layers) = (2, 3, 2, 2, 3);
+                let lay = layout(l, f, n, s, layers);
+                let mut c = KvCache::new(lay, 10000.0, dtype, &device).unwrap();
+                // The layout's arithmetic: K and V, every layer, rows × kv heads × head dim.
+                let row = 2 * layers * KVH * HD * size;
+                let want = CacheBytes {
+                    ring: n * f * row,
+                    pinned: l * row,
+                    merged: (l + n * f + s) * row,
+                };
+                assert_eq!(c.allocated_bytes(), want);
+                assert_eq!(want.total(), want.ring + want.pinned + want.merged);
+                let t = |r, base| -> Vec<Tensor<3>> {
+                    per_layer(layers, r, base, &device)
+                        .into_iter()
+                        .map(|t| t.cast(dtype))
+                        .collect()
+                };
+                c.set_prefix(&t(l, 1.0), &t(l, 2.0), &[true, false])
+                    .unwrap();
+                for chunk in 0..3 * n + 1 {
+                    let frame = t(f, chunk as f32);
+                    c.push_frame(&frame, &frame, &[true, false, true]).unwrap();
+                    assert_eq!(c.allocated_bytes(), want, "after push {chunk}");
+                    c.merge().unwrap();
+                    c.reset_dynamic().unwrap();
+                    for layer in 0..layers {
+                        let d = rows(s, 7.0, &device).cast(dtype);
+                        c.write_dynamic(layer, d.clone(), d).unwrap();
+                    }
+                    let view = c.merged_kv(0).unwrap();
+                    assert_eq!(c.allocated_bytes(), want, "views are not counted");
+                    drop(view);
+                    c.split();
+                    if chunk % 3 == 2 {
+                        c.evict_oldest();
+                    }
+                    assert_eq!(c.allocated_bytes(), want, "after chunk {chunk}");
+                }
+                c.clear_window();
+                assert_eq!(c.allocated_bytes(), want);
             }
         }
     }

@@ -87,6 +87,10 @@
 //!   Not yet exercised here (CI never builds `cuda`); with burn-fusion in between, the same
 //!   must be re-checked when the CUDA path lands.
 //!
+//! [`KvCache::allocated_bytes`] measures the buffers ([`CacheBytes`]: ring, pinned, merged),
+//! from each tensor's own shape and dtype; the unit test `allocated_bytes_are_measured_and_constant`
+//! checks it equals the layout's row arithmetic and never changes over a stream.
+//!
 //! Views handed out ([`KvCache::merged_kv`], [`KvCache::prefix_kv`], [`KvCache::frame_kv`])
 //! share their buffer: drop them before the next write (attention consumes them), or that write
 //! must copy. The unit test `buffers_are_written_in_place` checks, on flex and ndarray, that
@@ -127,7 +131,7 @@ mod ring;
 pub mod rope;
 
 pub use error::CacheError;
-pub use kv::KvCache;
+pub use kv::{CacheBytes, KvCache};
 pub use layout::{CacheLayout, KvShape, Regions};
 pub use mask::{HistoryPolicy, Mask, MaskBuilder, Region, SuffixRule, Token, may_attend};
 pub use mask_tensor::mask_tensor;

@@ -67,6 +67,67 @@
 //! frames no longer in the window, and [`Chunk::drift_possible`] says so (it is computed from
 //! which frames each cached frame attended, not guessed).
 //!
+//! ## Cache ablation (E4)
+//! NaiveCache (steps `k ≥ 1` keep `D`'s K/V of step 0) against the Standard oracle, on the tiny
+//! fixture models, N = 3, L = 4, 7 chunks (a stream of 2N + 1 frames), 10 Euler steps, f32;
+//! flex and ndarray agree to 6 digits (`tests/streaming/e4.rs`, which asserts each Naive MSE is
+//! above a tenth of these and Reflex's is exactly 0, and that the Naive cells here match what
+//! it measures, to the digits shown):
+//!
+//! | MSE vs oracle | PI0 | PI0.5 | SmolVLA |
+//! |---|---|---|---|
+//! | Standard (oracle) | 0 | 0 | 0 |
+//! | NaiveCache | 3.91e-2 | 2.61e-4 | 1.07e-2 |
+//! | Reflex | 0 | 0 | 0 |
+//! | NaiveCache max \|Δ\| | 1.021e0 | 8.077e-2 | 5.838e-1 |
+//!
+//! PI0.5's Naive error is the smallest: its timestep reaches the action tokens' K/V only through
+//! the adaptive norms.
+//!
+//! ## Memory per layout
+//! [`StreamingPolicy::memory_report`] **measures** the cache: the ring, pinned and merged bytes
+//! are summed from the tensors the [`KvCache`](reflex_cache::KvCache) holds
+//! ([`KvCache::allocated_bytes`](reflex_cache::KvCache::allocated_bytes), shape × dtype size of
+//! every layer's K and V buffer). All three are allocated once and never change: per layer K and
+//! V of `N·F` ring rows, `L` pinned rows and `L + N·F + S` merged rows, each row
+//! `kv_heads × head_dim` elements. Raw frames are the stored inputs of the window (constant once
+//! N frames are in). `tests/streaming/memory.rs` prints this table and fails if a row here
+//! differs from what it measures (tiny fixture models, f32, after N frames, over a stream of
+//! 4N + 3 frames with acts, evictions and strategy switches) or computes
+//! ([`MemoryReport::for_layout`], full-size PI0 per DESIGN.md §7: Gemma 2B's 18 layers, 1 K/V head
+//! of 256, bf16, F = 2 cameras × 256 + 48 text tokens = 560, S = 1 + 50; raw frames 2 × 3 × 224 ×
+//! 224 f32 pixels plus tokens and masks). Bytes:
+//!
+//! | model | layers × kv heads × head dim | bytes/elem | N | L | F | S | ring | pinned | merged | cache total | raw frames |
+//! |---|---|---|---|---|---|---|---|---|---|---|---|
+//! | PI0 tiny | 2 × 1 × 16 | 4 | 1 | 0 | 42 | 11 | 10752 | 0 | 13568 | 24320 | 75316 |
+//! | PI0 tiny | 2 × 1 × 16 | 4 | 1 | 4 | 42 | 11 | 10752 | 1024 | 14592 | 26368 | 75316 |
+//! | PI0 tiny | 2 × 1 × 16 | 4 | 3 | 0 | 42 | 11 | 32256 | 0 | 35072 | 67328 | 225948 |
+//! | PI0 tiny | 2 × 1 × 16 | 4 | 3 | 4 | 42 | 11 | 32256 | 1024 | 36096 | 69376 | 225948 |
+//! | PI0 tiny | 2 × 1 × 16 | 4 | 4 | 0 | 42 | 11 | 43008 | 0 | 45824 | 88832 | 301264 |
+//! | PI0 tiny | 2 × 1 × 16 | 4 | 4 | 4 | 42 | 11 | 43008 | 1024 | 46848 | 90880 | 301264 |
+//! | PI0.5 tiny | 2 × 1 × 16 | 4 | 1 | 0 | 42 | 10 | 10752 | 0 | 13312 | 24064 | 75316 |
+//! | PI0.5 tiny | 2 × 1 × 16 | 4 | 1 | 4 | 42 | 10 | 10752 | 1024 | 14336 | 26112 | 75316 |
+//! | PI0.5 tiny | 2 × 1 × 16 | 4 | 3 | 0 | 42 | 10 | 32256 | 0 | 34816 | 67072 | 225948 |
+//! | PI0.5 tiny | 2 × 1 × 16 | 4 | 3 | 4 | 42 | 10 | 32256 | 1024 | 35840 | 69120 | 225948 |
+//! | PI0.5 tiny | 2 × 1 × 16 | 4 | 4 | 0 | 42 | 10 | 43008 | 0 | 45568 | 88576 | 301264 |
+//! | PI0.5 tiny | 2 × 1 × 16 | 4 | 4 | 4 | 42 | 10 | 43008 | 1024 | 46592 | 90624 | 301264 |
+//! | SmolVLA tiny | 4 × 2 × 16 | 4 | 1 | 0 | 18 | 11 | 18432 | 0 | 29696 | 48128 | 98356 |
+//! | SmolVLA tiny | 4 × 2 × 16 | 4 | 1 | 4 | 18 | 11 | 18432 | 4096 | 33792 | 56320 | 98356 |
+//! | SmolVLA tiny | 4 × 2 × 16 | 4 | 3 | 0 | 18 | 11 | 55296 | 0 | 66560 | 121856 | 295068 |
+//! | SmolVLA tiny | 4 × 2 × 16 | 4 | 3 | 4 | 18 | 11 | 55296 | 4096 | 70656 | 130048 | 295068 |
+//! | SmolVLA tiny | 4 × 2 × 16 | 4 | 4 | 0 | 18 | 11 | 73728 | 0 | 84992 | 158720 | 393424 |
+//! | SmolVLA tiny | 4 × 2 × 16 | 4 | 4 | 4 | 18 | 11 | 73728 | 4096 | 89088 | 166912 | 393424 |
+//! | PI0 full size (computed) | 18 × 1 × 256 | 2 | 1 | 0 | 560 | 51 | 10321920 | 0 | 11261952 | 21583872 | 1204466 |
+//! | PI0 full size (computed) | 18 × 1 × 256 | 2 | 1 | 32 | 560 | 51 | 10321920 | 589824 | 11851776 | 22763520 | 1204466 |
+//! | PI0 full size (computed) | 18 × 1 × 256 | 2 | 4 | 0 | 560 | 51 | 41287680 | 0 | 42227712 | 83515392 | 4817864 |
+//! | PI0 full size (computed) | 18 × 1 × 256 | 2 | 4 | 32 | 560 | 51 | 41287680 | 589824 | 42817536 | 84695040 | 4817864 |
+//! | PI0 full size (computed) | 18 × 1 × 256 | 2 | 10 | 0 | 560 | 51 | 103219200 | 0 | 104159232 | 207378432 | 12044660 |
+//! | PI0 full size (computed) | 18 × 1 × 256 | 2 | 10 | 32 | 560 | 51 | 103219200 | 589824 | 104749056 | 208558080 | 12044660 |
+//!
+//! Full-size PI0 with L = 0 in MiB: N = 1: ring 9.84, merged 10.74, cache 20.58; N = 4: ring
+//! 39.38, merged 40.27, cache 79.65; N = 10: ring 98.44, merged 99.33, cache 197.77.
+//!
 //! ## Threads
 //! `observe` (perception thread) and `act` (policy thread) may run concurrently on one
 //! `&StreamingPolicy` (it is `Sync`; scoped threads or an `Arc` share it). Ownership:
@@ -110,7 +171,7 @@ pub use config::{Strategy, StreamConfig};
 pub use error::StreamError;
 pub use model::{ModelGeometry, StreamingModel};
 pub use policy::StreamingPolicy;
-pub use reflex_cache::HistoryPolicy;
+pub use reflex_cache::{CacheBytes, HistoryPolicy};
 pub use report::{ActTiming, Chunk, MemoryReport, Observed, PolicyStats};
 pub use window::Frame;
 

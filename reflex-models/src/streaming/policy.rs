@@ -228,15 +228,20 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         lock(&self.state).shared_writes
     }
 
-    /// Bytes held per region. The cache buffers are allocated once, in [`Self::new`]; the raw
-    /// frames grow until the window is full and stay constant after.
+    /// Bytes held per region, **measured**: the ring, pinned and merged bytes are summed from the
+    /// tensors the cache holds right now ([`KvCache::allocated_bytes`]: each buffer's shape ×
+    /// dtype size), the raw frames from the stored window. The cache buffers are allocated once,
+    /// in [`Self::new`], so they equal [`MemoryReport::for_layout`]'s arithmetic and never change;
+    /// the raw frames grow until the window is full and stay constant after.
     pub fn memory_report(&self) -> MemoryReport {
-        let raw = lock(&self.state)
-            .window
-            .iter()
-            .map(StoredFrame::raw_bytes)
-            .sum();
-        MemoryReport::for_layout(&self.layout, self.model.dtype().size(), raw)
+        let state = lock(&self.state);
+        let raw = state.window.iter().map(StoredFrame::raw_bytes).sum();
+        MemoryReport::measured(
+            &self.layout,
+            state.cache.dtype().size(),
+            state.cache.allocated_bytes(),
+            raw,
+        )
     }
 
     /// Pins the instruction `P` (`L` tokens and their masks; empty when `L = 0`): encodes it

@@ -3,7 +3,7 @@
 use std::time::Duration;
 
 use burn::prelude::*;
-use reflex_cache::{CacheLayout, HistoryPolicy};
+use reflex_cache::{CacheBytes, CacheLayout, HistoryPolicy};
 use serde::Serialize;
 
 use super::Strategy;
@@ -91,7 +91,8 @@ pub struct PolicyStats {
 }
 
 /// Bytes held per region of the policy's state (persistent buffers only; the transient
-/// per-chunk tensors are not counted).
+/// per-chunk tensors are not counted). From a policy the cache regions are measured from the
+/// tensors its cache holds; from [`for_layout`](Self::for_layout) they are computed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct MemoryReport {
     /// `L`.
@@ -124,14 +125,30 @@ pub struct MemoryReport {
 }
 
 impl MemoryReport {
-    /// The report of `layout` with `dtype_bytes` per cached element and `raw_frame_bytes` of stored
-    /// frames (what [`StreamingPolicy::memory_report`](super::StreamingPolicy::memory_report)
-    /// returns; usable for a layout without allocating it, e.g. a full-size model's).
+    /// The report of `layout` with `dtype_bytes` per cached element and `raw_frame_bytes` of
+    /// stored frames, **computed** from the layout's row arithmetic (usable for a layout without
+    /// allocating it, e.g. a full-size model's).
+    /// [`StreamingPolicy::memory_report`](super::StreamingPolicy::memory_report) instead
+    /// measures its cache ([`measured`](Self::measured)); the memory tests check the two agree.
     pub fn for_layout(layout: &CacheLayout, dtype_bytes: usize, raw_frame_bytes: usize) -> Self {
         let row = 2 * layout.layers() * layout.kv_heads() * layout.head_dim() * dtype_bytes;
-        let ring_bytes = layout.ring_rows() * row;
-        let pinned_bytes = layout.prefix_len() * row;
-        let merged_bytes = layout.merged_rows() * row;
+        let bytes = CacheBytes {
+            ring: layout.ring_rows() * row,
+            pinned: layout.prefix_len() * row,
+            merged: layout.merged_rows() * row,
+        };
+        Self::measured(layout, dtype_bytes, bytes, raw_frame_bytes)
+    }
+
+    /// The report of a cache of `layout` whose buffers hold `bytes`, as
+    /// [`KvCache::allocated_bytes`](reflex_cache::KvCache::allocated_bytes) measures them from
+    /// the tensors, plus `raw_frame_bytes` of stored frames.
+    pub fn measured(
+        layout: &CacheLayout,
+        dtype_bytes: usize,
+        bytes: CacheBytes,
+        raw_frame_bytes: usize,
+    ) -> Self {
         Self {
             prefix_len: layout.prefix_len(),
             frame_len: layout.frame_len(),
@@ -141,11 +158,20 @@ impl MemoryReport {
             kv_heads: layout.kv_heads(),
             head_dim: layout.head_dim(),
             dtype_bytes,
-            ring_bytes,
-            pinned_bytes,
-            merged_bytes,
+            ring_bytes: bytes.ring,
+            pinned_bytes: bytes.pinned,
+            merged_bytes: bytes.merged,
             raw_frame_bytes,
-            total_bytes: ring_bytes + pinned_bytes + merged_bytes + raw_frame_bytes,
+            total_bytes: bytes.total() + raw_frame_bytes,
+        }
+    }
+
+    /// The cache regions' bytes (ring, pinned, merged).
+    pub fn cache_bytes(&self) -> CacheBytes {
+        CacheBytes {
+            ring: self.ring_bytes,
+            pinned: self.pinned_bytes,
+            merged: self.merged_bytes,
         }
     }
 }
