@@ -184,6 +184,10 @@ pub struct BenchReport {
     pub warmup: usize,
     /// Peak resident memory of the process (Linux `VmHWM`), if known.
     pub peak_rss_bytes: Option<u64>,
+    /// Bytes the device's allocator holds after the run (`bytes_reserved`), on devices that
+    /// report it (CUDA): weights, caches and the pages kept for reuse, close to the run's
+    /// high-water mark (the pools keep pages; exact only if nothing was released).
+    pub device_reserved_bytes: Option<u64>,
     /// The inference table, one row per strategy (Standard first: the oracle).
     pub inference: Vec<InferenceRow>,
     /// Simulated scheduling with the measured latencies.
@@ -387,6 +391,7 @@ fn go<M: StreamingModel + 'static>(
         chunks: args.chunks,
         warmup: args.warmup,
         peak_rss_bytes: peak_rss(),
+        device_reserved_bytes: model.device().memory_pool_usage().map(|u| u.bytes_reserved),
         inference,
         responsiveness,
         window_sweep,
@@ -469,6 +474,13 @@ pub fn markdown(r: &BenchReport) -> String {
         "\nOracle = Standard. Cache memory: the policy's persistent buffers (ring, pinned prefix, merged buffer, stored raw frames). Peak resident memory of the whole process: {}.\n",
         r.peak_rss_bytes.map_or("unknown".into(), human_bytes)
     );
+    if let Some(b) = r.device_reserved_bytes {
+        let _ = writeln!(
+            t,
+            "Device memory held by the allocator after the run (weights, caches, pages kept for reuse): {}.\n",
+            human_bytes(b)
+        );
+    }
     let _ = writeln!(
         t,
         "## Responsiveness at {} Hz (C = {}; simulated clock, {} s per cell, inference latency resampled from the measured act samples above)\n",
