@@ -206,30 +206,29 @@ fn tensor_sources(
         .iter()
         .map(|(k, e)| (canonical_key(k), e))
         .collect();
+    // The stems whose gate and up projections pack: both present, the same 2-D shape.
+    let packed: std::collections::BTreeSet<&str> = by_key
+        .iter()
+        .filter(|_| pack)
+        .filter_map(|(key, gate)| {
+            let stem = key.strip_suffix("mlp.gate_proj.weight")?;
+            let up = by_key.get(&format!("{stem}mlp.up_proj.weight"))?;
+            (up.shape == gate.shape && gate.shape.len() == 2).then_some(stem)
+        })
+        .collect();
     let mut out = BTreeMap::new();
     for (key, e) in &by_key {
-        let pair = pack
-            .then(|| key.strip_suffix("mlp.gate_proj.weight"))
-            .flatten()
-            .and_then(|stem| {
-                let up = by_key.get(&format!("{stem}mlp.up_proj.weight"))?;
-                (up.shape == e.shape && e.shape.len() == 2).then_some((stem, *up))
-            });
-        if let Some((stem, up)) = pair {
-            let shape = vec![2 * e.shape[0], e.shape[1]];
+        let stem_of = |suffix| key.strip_suffix(suffix).filter(|s| packed.contains(s));
+        if let Some(stem) = stem_of("mlp.gate_proj.weight") {
+            let up = by_key[&format!("{stem}mlp.up_proj.weight")];
             out.insert(
                 format!("{stem}mlp.{PACKED_GATE_UP}.weight"),
-                (shape, vec![(*e).clone(), up.clone()]),
+                (
+                    vec![2 * e.shape[0], e.shape[1]],
+                    vec![(*e).clone(), up.clone()],
+                ),
             );
-            continue;
-        }
-        let packed_up = pack
-            && key.strip_suffix("mlp.up_proj.weight").is_some_and(|stem| {
-                by_key
-                    .get(&format!("{stem}mlp.gate_proj.weight"))
-                    .is_some_and(|g| g.shape == e.shape && e.shape.len() == 2)
-            });
-        if !packed_up {
+        } else if stem_of("mlp.up_proj.weight").is_none() {
             out.insert(key.clone(), (e.shape.clone(), vec![(*e).clone()]));
         }
     }

@@ -11,7 +11,7 @@ use super::compare::Produced;
 use crate::config::{LeRobotPiConfig, PiArch};
 use crate::error::Result;
 use crate::pi0::masks::{segment_mask, suffix_mask, suffix_rule};
-use crate::pi0::{FrameInputs, LoadOptions, Noise, PiModel};
+use crate::pi0::{FrameInputs, LoadOptions, Noise, PiModel, Sampled};
 
 pub(super) fn host_f32<const D: usize>(t: Tensor<D>, shape: Vec<usize>) -> HostTensor {
     let data: Vec<f32> = t
@@ -241,6 +241,19 @@ pub fn reproduce(
         None,
         true,
     )?;
+    put_flow(&mut put, case, &sampled, h, ad);
+    Ok((out, notes))
+}
+
+/// The flow's outputs of a traced `sampled` run: every step's `x_t` / `v_t`, the timesteps,
+/// the actions `[1, h, ad]` and, when the case names an `action_dim`, the unpadded actions.
+pub(super) fn put_flow(
+    put: &mut impl FnMut(&str, Produced),
+    case: &CaseFiles,
+    sampled: &Sampled,
+    h: usize,
+    ad: usize,
+) {
     let n = sampled.steps.len();
     let stack = |f: &dyn Fn(&crate::pi0::StepTrace) -> Tensor<2>| {
         Tensor::stack::<3>(sampled.steps.iter().map(f).collect(), 0).unsqueeze_dim::<4>(1)
@@ -267,11 +280,10 @@ pub fn reproduce(
     if let Ok(action_dim) = case.meta_usize("action_dim")
         && action_dim <= ad
     {
-        let unpadded = sampled.actions.narrow(1, 0, action_dim);
+        let unpadded = sampled.actions.clone().narrow(1, 0, action_dim);
         put(
             "out.actions_unpadded",
             Produced::full(host_f32(unpadded, vec![1, h, action_dim])),
         );
     }
-    Ok((out, notes))
 }

@@ -5,9 +5,9 @@ use std::collections::BTreeMap;
 use burn::prelude::*;
 use reflex_cache::positions::{count_valid, positions_after};
 
-use super::case::{CaseFiles, HostData, HostTensor};
+use super::case::CaseFiles;
 use super::compare::Produced;
-use super::pi::{f32_tensor, host_bool, host_f32, host_i64};
+use super::pi::{f32_tensor, host_bool, host_f32, host_i64, put_flow};
 use crate::config::{SmolVlaConfig, SmolVlmConfig};
 use crate::error::Result;
 use crate::pi0::masks::suffix_mask;
@@ -182,37 +182,6 @@ pub fn reproduce(
         None,
         true,
     )?;
-    let n = sampled.steps.len();
-    let stack = |f: &dyn Fn(&crate::pi0::StepTrace) -> Tensor<2>| {
-        Tensor::stack::<3>(sampled.steps.iter().map(f).collect(), 0).unsqueeze_dim::<4>(1)
-    };
-    put(
-        "out.x_t_all",
-        Produced::full(host_f32(stack(&|s| s.x_t.clone()), vec![n, 1, h, ad])),
-    );
-    put(
-        "out.v_t_all",
-        Produced::full(host_f32(stack(&|s| s.v_t.clone()), vec![n, 1, h, ad])),
-    );
-    put(
-        "out.timesteps",
-        Produced::full(HostTensor {
-            shape: vec![n],
-            data: HostData::F32(sampled.steps.iter().map(|s| s.t).collect()),
-        }),
-    );
-    put(
-        "out.actions",
-        Produced::full(host_f32(sampled.actions.clone(), vec![1, h, ad])),
-    );
-    if let Ok(action_dim) = case.meta_usize("action_dim")
-        && action_dim <= ad
-    {
-        let unpadded = sampled.actions.narrow(1, 0, action_dim);
-        put(
-            "out.actions_unpadded",
-            Produced::full(host_f32(unpadded, vec![1, h, action_dim])),
-        );
-    }
+    put_flow(&mut put, case, &sampled, h, ad);
     Ok((out, notes))
 }

@@ -2,8 +2,14 @@
 //! rotated context the expert attends.
 
 use burn::prelude::*;
+use burn::tensor::DType;
+use reflex_cache::{RopeTable, mask_tensor};
+use reflex_kernels::rope;
 
+use super::masks::segment_mask;
 use crate::error::{ModelError, Result};
+use crate::nn::attention::attention;
+use crate::nn::decoder::DecoderLayer;
 
 /// One layer's keys and values, `[T, kv_heads, head_dim]` each (the cache's layout).
 #[derive(Debug, Clone)]
@@ -128,4 +134,60 @@ impl Context {
         }
         Ok(())
     }
+}
+
+/// Runs a checked segment through the VLM decoder `layers` over an optional `context` (rows
+/// before it, keys rotated), keeping each layer's K (before rotation) and V: the encode shared
+/// by PI0 / PI0.5 and SmolVLA. The last layer's output is not needed, so its attention and MLP
+/// are skipped.
+///
+/// # Shapes
+/// - `embs`: `[T, width]`; `valid`, `positions`: `[T]`
+pub(crate) fn encode_layers(
+    layers: &[DecoderLayer],
+    embs: Tensor<2>,
+    valid: &[bool],
+    positions: &[usize],
+    context: Option<&Context>,
+    rope_table: &RopeTable,
+    dtype: DType,
+) -> Result<SegmentKv> {
+    let device = embs.device();
+    let ctx_valid: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
+    let mask = mask_tensor(&segment_mask(ctx_valid, valid), &device);
+    let (cos, sin) = rope_table.cos_sin(positions, &device);
+    let mut x = embs.cast(dtype);
+    let mut out = Vec::with_capacity(layers.len());
+    for (l, layer) in layers.iter().enumerate() {
+        let p = layer.pre_attention(&x, None)?;
+        out.push(LayerKv {
+            k: p.k.clone(),
+            v: p.v.clone(),
+        });
+        if l + 1 == layers.len() {
+            break;
+        }
+        let q = rope(p.q, &cos, &sin)?;
+        let k = rope(p.k, &cos, &sin)?;
+        let (k, v) = match context {
+            Some(c) => (
+                Tensor::cat(vec![c.layers[l].k.clone(), k], 0),
+                Tensor::cat(vec![c.layers[l].v.clone(), p.v], 0),
+            ),
+            None => (k, p.v),
+        };
+        let a = attention(
+            q.unsqueeze_dim(0),
+            k.unsqueeze_dim(0),
+            v.unsqueeze_dim(0),
+            Some(&mask),
+        )
+        .squeeze_dim::<3>(0);
+        x = layer.post_attention(x, a, p.gate, None)?;
+    }
+    Ok(SegmentKv {
+        layers: out,
+        positions: positions.to_vec(),
+        valid: valid.to_vec(),
+    })
 }

@@ -4,13 +4,12 @@ use burn::prelude::*;
 use burn::tensor::{DType, Int, TensorData};
 use reflex_kernels::{dynamic_attention, rope};
 
-use super::context::{Context, LayerKv, SegmentKv};
+use super::context::{Context, LayerKv, SegmentKv, encode_layers};
 use super::head::Suffix;
-use super::masks::{segment_mask, suffix_mask, suffix_rule};
+use super::masks::{suffix_mask, suffix_rule};
 use super::model::PiModel;
 use crate::config::PiVariant;
 use crate::error::{ModelError, Result};
-use crate::nn::attention::attention;
 use reflex_cache::mask_tensor;
 
 /// Embedded tokens and their validity.
@@ -22,7 +21,11 @@ pub struct Embedded {
     pub valid: Vec<bool>,
 }
 
-fn shape_err(what: &str, expected: impl std::fmt::Debug, got: impl std::fmt::Debug) -> ModelError {
+pub(crate) fn shape_err(
+    what: &str,
+    expected: impl std::fmt::Debug,
+    got: impl std::fmt::Debug,
+) -> ModelError {
     ModelError::Shape {
         what: what.into(),
         expected: format!("{expected:?}"),
@@ -204,44 +207,15 @@ impl PiModel {
             self.check_context(c)?;
         }
         self.check_positions(positions)?;
-        let ctx_valid: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
-        let mask = mask_tensor(&segment_mask(ctx_valid, valid), &self.device);
-        let (cos, sin) = self.rope.cos_sin(positions, &self.device);
-        let layers = &self.paligemma_with_expert.paligemma.language_model.layers;
-        let mut x = embs.cast(self.dtype);
-        let mut out = Vec::with_capacity(layers.len());
-        for (l, layer) in layers.iter().enumerate() {
-            let p = layer.pre_attention(&x, None)?;
-            out.push(LayerKv {
-                k: p.k.clone(),
-                v: p.v.clone(),
-            });
-            if l + 1 == layers.len() {
-                break;
-            }
-            let q = rope(p.q, &cos, &sin)?;
-            let k = rope(p.k, &cos, &sin)?;
-            let (k, v) = match context {
-                Some(c) => (
-                    Tensor::cat(vec![c.layers[l].k.clone(), k], 0),
-                    Tensor::cat(vec![c.layers[l].v.clone(), p.v], 0),
-                ),
-                None => (k, p.v),
-            };
-            let a = attention(
-                q.unsqueeze_dim(0),
-                k.unsqueeze_dim(0),
-                v.unsqueeze_dim(0),
-                Some(&mask),
-            )
-            .squeeze_dim::<3>(0);
-            x = layer.post_attention(x, a, p.gate, None)?;
-        }
-        Ok(SegmentKv {
-            layers: out,
-            positions: positions.to_vec(),
-            valid: valid.to_vec(),
-        })
+        encode_layers(
+            &self.paligemma_with_expert.paligemma.language_model.layers,
+            embs,
+            valid,
+            positions,
+            context,
+            &self.rope,
+            self.dtype,
+        )
     }
 
     /// The sinusoidal time embedding `[1, expert_width]` in f32 (angle in f64).

@@ -2,14 +2,14 @@
 //!
 //! See the crate docs for the API and its conventions.
 
-mod context;
-mod forward;
+pub(crate) mod context;
+pub(crate) mod forward;
 mod head;
 mod infer;
 pub mod masks;
 mod model;
 pub mod paths;
-mod sample;
+pub(crate) mod sample;
 
 pub use context::{Context, LayerKv, SegmentKv};
 pub use forward::{ConcatAttention, Embedded, SuffixAttention};

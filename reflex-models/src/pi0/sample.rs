@@ -63,35 +63,49 @@ pub fn euler_times(steps: usize) -> (f32, Vec<f32>) {
     (dt64 as f32, times)
 }
 
+/// Seeded N(0, I) noise `[chunk, width]` in f32, drawn on the host (the same on every backend).
+pub(crate) fn seeded_noise(seed: u64, chunk: usize, width: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(
+        TensorData::new(crate::noise::gaussian(seed, chunk * width), [chunk, width]),
+        (device, DType::F32),
+    )
+}
+
+/// The Euler loop's starting point from `noise`: f32 `[chunk, width]`, finite.
+///
+/// # Errors
+/// Another shape; NaN/Inf.
+pub(crate) fn resolve_noise(
+    noise: Noise,
+    chunk: usize,
+    width: usize,
+    device: &Device,
+) -> Result<Tensor<2>> {
+    let x = match noise {
+        Noise::Given(x) => x.cast(DType::F32),
+        Noise::Seeded(seed) => seeded_noise(seed, chunk, width, device),
+    };
+    if x.dims() != [chunk, width] {
+        return Err(ModelError::Shape {
+            what: "noise".into(),
+            expected: format!("{:?}", [chunk, width]),
+            got: format!("{:?}", x.dims()),
+        });
+    }
+    check_finite("noise", &x)?;
+    Ok(x)
+}
+
 impl PiModel {
     /// Seeded N(0, I) noise `[chunk, max_action_dim]`, f32.
     pub fn seeded_noise(&self, seed: u64) -> Tensor<2> {
         let a = &self.config.arch;
-        let n = a.chunk_size * a.max_action_dim;
-        Tensor::from_data(
-            TensorData::new(
-                crate::noise::gaussian(seed, n),
-                [a.chunk_size, a.max_action_dim],
-            ),
-            (&self.device, DType::F32),
-        )
+        seeded_noise(seed, a.chunk_size, a.max_action_dim, &self.device)
     }
 
     fn resolve_noise(&self, noise: Noise) -> Result<Tensor<2>> {
         let a = &self.config.arch;
-        let x = match noise {
-            Noise::Given(x) => x.cast(DType::F32),
-            Noise::Seeded(seed) => self.seeded_noise(seed),
-        };
-        if x.dims() != [a.chunk_size, a.max_action_dim] {
-            return Err(ModelError::Shape {
-                what: "noise".into(),
-                expected: format!("{:?}", [a.chunk_size, a.max_action_dim]),
-                got: format!("{:?}", x.dims()),
-            });
-        }
-        check_finite("noise", &x)?;
-        Ok(x)
+        resolve_noise(noise, a.chunk_size, a.max_action_dim, &self.device)
     }
 
     /// The Euler loop over a prepared context: `steps` (default: the configured number) steps

@@ -6,11 +6,11 @@ use burn::tensor::DType;
 use reflex_cache::{SuffixRule, mask_tensor};
 use reflex_kernels::{dynamic_attention, rope};
 
-use super::forward::shape_err;
 use super::masks::{cross_mask, suffix_rule};
 use super::model::SmolVlaModel;
 use crate::config::ExpertLayerKind;
 use crate::error::{ModelError, Result};
+use crate::pi0::forward::shape_err;
 use crate::pi0::{ConcatAttention, Context, LayerKv, SuffixAttention};
 
 /// The cross layers' keys and values for one context: per expert layer `l` that cross-attends,

@@ -3,35 +3,13 @@
 
 use burn::prelude::*;
 use burn::tensor::{DType, Int, TensorData};
-use reflex_cache::mask_tensor;
 use reflex_kernels::rope;
 
 use super::model::SmolVlaModel;
 use crate::error::{ModelError, Result};
-use crate::nn::attention::attention;
-use crate::pi0::masks::segment_mask;
+use crate::pi0::context::encode_layers;
+use crate::pi0::forward::{check_finite, shape_err};
 use crate::pi0::{Context, Embedded, FrameInputs, LayerKv, PiHead, SegmentKv};
-
-pub(crate) fn shape_err(
-    what: &str,
-    expected: impl std::fmt::Debug,
-    got: impl std::fmt::Debug,
-) -> ModelError {
-    ModelError::Shape {
-        what: what.into(),
-        expected: format!("{expected:?}"),
-        got: format!("{got:?}"),
-    }
-}
-
-/// NaN/Inf check of a user input (reads the tensor back once).
-pub(crate) fn check_finite<const D: usize>(what: &str, x: &Tensor<D>) -> Result<()> {
-    if x.clone().is_finite().all().into_scalar::<bool>() {
-        Ok(())
-    } else {
-        Err(ModelError::NonFinite(what.into()))
-    }
-}
 
 impl SmolVlaModel {
     /// Vision encoder, pixel-shuffle connector and `× √text_width` on every camera (the factor
@@ -252,44 +230,15 @@ impl SmolVlaModel {
             self.check_context(c)?;
         }
         self.check_positions(positions)?;
-        let ctx_valid: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
-        let mask = mask_tensor(&segment_mask(ctx_valid, valid), &self.device);
-        let (cos, sin) = self.rope.cos_sin(positions, &self.device);
-        let layers = &self.vlm_with_expert.vlm.text_model.layers;
-        let mut x = embs.cast(self.dtype);
-        let mut out = Vec::with_capacity(layers.len());
-        for (l, layer) in layers.iter().enumerate() {
-            let p = layer.pre_attention(&x, None)?;
-            out.push(LayerKv {
-                k: p.k.clone(),
-                v: p.v.clone(),
-            });
-            if l + 1 == layers.len() {
-                break;
-            }
-            let q = rope(p.q, &cos, &sin)?;
-            let k = rope(p.k, &cos, &sin)?;
-            let (k, v) = match context {
-                Some(c) => (
-                    Tensor::cat(vec![c.layers[l].k.clone(), k], 0),
-                    Tensor::cat(vec![c.layers[l].v.clone(), p.v], 0),
-                ),
-                None => (k, p.v),
-            };
-            let a = attention(
-                q.unsqueeze_dim(0),
-                k.unsqueeze_dim(0),
-                v.unsqueeze_dim(0),
-                Some(&mask),
-            )
-            .squeeze_dim::<3>(0);
-            x = layer.post_attention(x, a, None, None)?;
-        }
-        Ok(SegmentKv {
-            layers: out,
-            positions: positions.to_vec(),
-            valid: valid.to_vec(),
-        })
+        encode_layers(
+            &self.vlm_with_expert.vlm.text_model.layers,
+            embs,
+            valid,
+            positions,
+            context,
+            &self.rope,
+            self.dtype,
+        )
     }
 
     /// The state token's embedding `state_proj(pad(state))`, `[1, text_width]`.

@@ -2,10 +2,8 @@
 //! loop from t = 1 (noise) to t = 0 (actions).
 
 use burn::prelude::*;
-use burn::tensor::{DType, TensorData};
 use reflex_cache::positions::positions_after;
 
-use super::forward::check_finite;
 use super::model::SmolVlaModel;
 use crate::error::{ModelError, Result};
 use crate::pi0::{
@@ -29,31 +27,12 @@ impl SmolVlaModel {
     /// backend).
     pub fn seeded_noise(&self, seed: u64) -> Tensor<2> {
         let a = &self.arch;
-        let n = a.chunk_size * a.max_action_dim;
-        Tensor::from_data(
-            TensorData::new(
-                crate::noise::gaussian(seed, n),
-                [a.chunk_size, a.max_action_dim],
-            ),
-            (&self.device, DType::F32),
-        )
+        crate::pi0::sample::seeded_noise(seed, a.chunk_size, a.max_action_dim, &self.device)
     }
 
     fn resolve_noise(&self, noise: Noise) -> Result<Tensor<2>> {
         let a = &self.arch;
-        let x = match noise {
-            Noise::Given(x) => x.cast(DType::F32),
-            Noise::Seeded(seed) => self.seeded_noise(seed),
-        };
-        if x.dims() != [a.chunk_size, a.max_action_dim] {
-            return Err(ModelError::Shape {
-                what: "noise".into(),
-                expected: format!("{:?}", [a.chunk_size, a.max_action_dim]),
-                got: format!("{:?}", x.dims()),
-            });
-        }
-        check_finite("noise", &x)?;
-        Ok(x)
+        crate::pi0::sample::resolve_noise(noise, a.chunk_size, a.max_action_dim, &self.device)
     }
 
     /// The Euler loop over a prepared context (frames + state token): `steps` (default: the
