@@ -73,6 +73,8 @@ pub(crate) fn seeded_noise(seed: u64, chunk: usize, width: usize, device: &Devic
 
 /// The Euler loop's starting point from `noise`: f32 `[chunk, width]`, finite.
 ///
+/// Seeded noise always has that shape.
+///
 /// # Errors
 /// Another shape; NaN/Inf.
 pub(crate) fn resolve_noise(
@@ -81,9 +83,11 @@ pub(crate) fn resolve_noise(
     width: usize,
     device: &Device,
 ) -> Result<Tensor<2>> {
+    // Seeded noise is finite by construction: only given noise is checked (a read-back, i.e.
+    // a device sync, that the per-chunk path should not pay for nothing).
     let x = match noise {
         Noise::Given(x) => x.cast(DType::F32),
-        Noise::Seeded(seed) => seeded_noise(seed, chunk, width, device),
+        Noise::Seeded(seed) => return Ok(seeded_noise(seed, chunk, width, device)),
     };
     if x.dims() != [chunk, width] {
         return Err(ModelError::Shape {
