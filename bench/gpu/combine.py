@@ -15,7 +15,10 @@ def main():
         "| kernel | shape | dtype | fused (ours) µs | burn ops µs | torch eager µs | torch fused op µs | burn ops / fused | torch eager / fused |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    gemm = [r for r in rust["rows"] if r["kernel"] == "gemm"]
     for r in rust["rows"]:
+        if r["kernel"] == "gemm":
+            continue
         k = (r["kernel"], r["shape"], r["dtype"])
         tr = t.get(k, {})
         te, tf = tr.get("torch_eager_us"), tr.get("torch_fused_us")
@@ -24,6 +27,23 @@ def main():
         lines.append(
             f"| {r['kernel']} | {r['shape']} | {r['dtype']} | {r['fused_us']:.1f} | {r['burn_ops_us']:.1f} | {fmt(te)} | {fmt(tf)} | {ratio(r['burn_ops_us'])} | {ratio(te)} |"
         )
+    if gemm:
+        lines += [
+            "",
+            "GEMM, the projections' exact shapes: burn's matmul (the path every model projection takes) vs torch.matmul (cuBLAS), same card.",
+            "",
+            "| shape (M×K·K×N) | dtype | burn µs | burn TFLOP/s | cuBLAS µs | cuBLAS TFLOP/s | burn ÷ cuBLAS time |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in gemm:
+            dims = r["shape"].split()[-1].replace("·", "×").split("×")
+            m, k, n = int(dims[0]), int(dims[1]), int(dims[3])
+            flop = 2.0 * m * k * n
+            tr = t.get(("gemm", r["shape"], r["dtype"]), {})
+            cu = tr.get("torch_eager_us")
+            b = r["fused_us"]
+            cu_cells = f"{cu:.1f} | {flop / cu / 1e6:.1f} | {b / cu:.2f}×" if cu else "– | – | –"
+            lines.append(f"| {r['shape']} | {r['dtype']} | {b:.1f} | {flop / b / 1e6:.1f} | {cu_cells} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if len(sys.argv) > 3:

@@ -16,6 +16,23 @@ import torch.nn.functional as F
 
 DYN, EXPERT, VLM, EXPERT_MLP, VLM_MLP = 51, 1024, 2048, 4096, 16384
 HEADS, HEAD_DIM, FRAME = 8, 256, 2 * 256 + 48
+SIGLIP, SIGLIP_MLP, IMAGE_TOKENS = 1152, 4304, 2 * 256
+# kernel-bench's GEMM_SHAPES (reflex-kernels/src/bin/shared/mod.rs): (what, M, K, N)
+GEMM_SHAPES = [
+    ("siglip qkvo", IMAGE_TOKENS, SIGLIP, SIGLIP),
+    ("siglip fc1", IMAGE_TOKENS, SIGLIP, SIGLIP_MLP),
+    ("siglip fc2", IMAGE_TOKENS, SIGLIP_MLP, SIGLIP),
+    ("projector", IMAGE_TOKENS, SIGLIP, VLM),
+    ("vlm q/o", FRAME, VLM, HEADS * HEAD_DIM),
+    ("vlm k/v", FRAME, VLM, HEAD_DIM),
+    ("vlm gate_up", FRAME, VLM, 2 * VLM_MLP),
+    ("vlm down", FRAME, VLM_MLP, VLM),
+    ("expert q", DYN, EXPERT, HEADS * HEAD_DIM),
+    ("expert k/v", DYN, EXPERT, HEAD_DIM),
+    ("expert o", DYN, HEADS * HEAD_DIM, EXPERT),
+    ("expert gate_up", DYN, EXPERT, 2 * EXPERT_MLP),
+    ("expert down", DYN, EXPERT_MLP, EXPERT),
+]
 MASK_VALUE = -2.3819763e38
 
 
@@ -182,6 +199,10 @@ def main():
             return gelu_tanh(gu[:, :EXPERT_MLP]) * gu[:, EXPERT_MLP:]
 
         add("packed_gate_up", f"[{DYN}, {EXPERT}] → 2×{EXPERT_MLP}", lambda: gelu_tanh(F.linear(x, wg)) * F.linear(x, wu), packed_mlp)
+        # cuBLAS (torch.matmul) on the projections' exact shapes, [M, K] @ [K, N] as burn stores them.
+        for what, m_, k_, n_ in GEMM_SHAPES:
+            a, w_ = r(m_, k_), r(k_, n_, scale=0.03)
+            add("gemm", f"{what} {m_}×{k_}·{k_}×{n_}", lambda: a @ w_)
     doc = {
         "device": torch.cuda.get_device_name(),
         "torch": torch.__version__,

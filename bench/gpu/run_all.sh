@@ -205,7 +205,9 @@ stage_reflex() {
             pi0_f32) want=$T_PI0_F32; args="--random pi0 --dtype f32 --window 1 --windows 1" ;;
             # The same as pi0_n1 with reflex-kernels' plain burn ops: fused vs unfused.
             pi0_unfused) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --unfused" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused)"; continue ;;
+            # The same as pi0_n1 with the loop run op by op instead of replayed as a CUDA graph.
+            pi0_nocapture) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture" ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_nocapture)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi

@@ -44,6 +44,7 @@ WORKLOADS = [
     ("pi05_n1", "Pi0.5 N=1"),
     ("smolvla_n1", "SmolVLA N=1"),
     ("pi0_n1_f32", "Pi0 N=1 (f32)"),
+    ("pi0_n1_nocapture", "Pi0 N=1 (loop op by op, no graph)"),
 ]
 MAIN = ("pi0_n1", "pi0_n10", "pi05_n1", "smolvla_n1")
 REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, for the notes)
@@ -52,6 +53,7 @@ REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, fo
     "pi05": "pi05_n1",
     "smolvla": "smolvla_n1",
     "pi0_f32": "pi0_n1_f32",
+    "pi0_nocapture": "pi0_n1_nocapture",
 }
 
 
@@ -345,7 +347,7 @@ def build(files, status):
                 wid = "pi0_n1"
             table[wid].extend(reflex_rows(run, rep, mem))
         else:
-            if run in ("pi0_n1", "pi0_f32") and step not in status and fname not in files:
+            if run in ("pi0_n1", "pi0_f32", "pi0_nocapture") and step not in status and fname not in files:
                 continue  # optional runs
             table[wid].append(stub("Reflex", fname, step_state(status, step, files, fname)))
     # Pi0 N=1 from the pi0 run's sweep when there is no N=1 run.

@@ -126,4 +126,37 @@ pub enum CacheError {
     /// A merged-buffer operation was called outside `merge() .. split()`.
     #[error("{0}: the cache is not merged (call merge() first)")]
     NotMerged(&'static str),
+    /// A [`WindowGather`](crate::WindowGather) failed (its own error is the source).
+    #[error("window gather: {0}")]
+    Gather(#[source] GatherError),
+}
+
+/// The error of a [`WindowGather`](crate::WindowGather) implementation, shared (cheap to clone;
+/// two are equal when they are the same error).
+#[derive(Debug, Clone)]
+pub struct GatherError(pub std::sync::Arc<dyn std::error::Error + Send + Sync>);
+
+impl GatherError {
+    /// Wraps `error`.
+    pub fn new(error: impl std::error::Error + Send + Sync + 'static) -> Self {
+        Self(std::sync::Arc::new(error))
+    }
+}
+
+impl PartialEq for GatherError {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
+impl std::fmt::Display for GatherError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+impl std::error::Error for GatherError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(self.0.as_ref())
+    }
 }

@@ -7,6 +7,7 @@ use core::ops::Range;
 use burn::prelude::*;
 use burn::tensor::DType;
 
+use crate::error::GatherError;
 use crate::mask::check_len;
 use crate::positions::prefix_positions;
 use crate::rope::rotate_half_parts;
@@ -68,8 +69,47 @@ impl CacheBytes {
 }
 
 /// Writes `values` into rows `rows` of `buffer`, in place when `buffer` is uniquely owned.
-fn write_rows(buffer: &mut Tensor<3>, rows: Range<usize>, values: Tensor<3>) {
+/// Returns 1 when it was not (the write replaced `buffer` by a copy: the buffer moved), else 0.
+fn write_rows(buffer: &mut Tensor<3>, rows: Range<usize>, values: Tensor<3>) -> u64 {
+    let moved = u64::from(!buffer.can_mut());
     buffer.inplace(|b| b.slice_assign([rows], values));
+    moved
+}
+
+/// A fused gather of the window into the merged buffer, plugged into [`KvCache::merge_with`]
+/// (reflex-models passes reflex-kernels' merge-gather kernel, which this crate cannot depend
+/// on). Its result must equal [`KvCache::merge`]'s: `merged_k[dst + r] = rotate(ring_k[src[r]])`
+/// at the row's position, `merged_v[dst + r] = ring_v[src[r]]`.
+pub trait WindowGather {
+    /// What one merge prepares once for every layer (row indices, cos/sin on the device).
+    type Plan;
+
+    /// The plan of one merge: ring row `src_rows[r]` goes to merged row `dst_start + r`, its key
+    /// rotated with `cos[r]`, `sin[r]` (`[rows, head_dim / 2]`, f32).
+    ///
+    /// # Errors
+    /// The implementation's, wrapped.
+    fn plan(
+        &self,
+        src_rows: Vec<usize>,
+        dst_start: usize,
+        cos: Tensor<2>,
+        sin: Tensor<2>,
+    ) -> Result<Self::Plan, GatherError>;
+
+    /// One layer: writes the plan's rows into `merged_k`, `merged_v` (in place when they are
+    /// uniquely owned) and returns them.
+    ///
+    /// # Errors
+    /// The implementation's, wrapped.
+    fn gather(
+        &self,
+        plan: &Self::Plan,
+        merged_k: Tensor<3>,
+        merged_v: Tensor<3>,
+        ring_k: &Tensor<3>,
+        ring_v: &Tensor<3>,
+    ) -> Result<(Tensor<3>, Tensor<3>), GatherError>;
 }
 
 /// The partitioned ring KV cache of one robot stream (batch 1).
@@ -91,6 +131,8 @@ pub struct KvCache {
     /// Pad mask of the frame in each slot, `N × F`.
     slot_valid: Vec<Vec<bool>>,
     merged: Option<MergedContext>,
+    /// Writes into a merged buffer that found it shared (see [`KvCache::merged_relocations`]).
+    merged_relocations: u64,
 }
 
 impl KvCache {
@@ -153,6 +195,7 @@ impl KvCache {
             prefix_valid: (layout.prefix_len() == 0).then(Vec::new),
             slot_valid: vec![vec![false; layout.frame_len()]; layout.max_frames()],
             merged: None,
+            merged_relocations: 0,
         })
     }
 
@@ -429,8 +472,9 @@ impl KvCache {
             .collect();
         for buf in &mut self.layers {
             if l > 0 {
-                write_rows(&mut buf.merged_k, 0..l, buf.prefix_k.clone());
-                write_rows(&mut buf.merged_v, 0..l, buf.prefix_v.clone());
+                self.merged_relocations +=
+                    write_rows(&mut buf.merged_k, 0..l, buf.prefix_k.clone())
+                        + write_rows(&mut buf.merged_v, 0..l, buf.prefix_v.clone());
             }
             for (src, dst, cos, sin) in &runs {
                 // Rotated halves go straight into the merged rows (no intermediate output); same
@@ -438,12 +482,67 @@ impl KvCache {
                 let k = buf.ring_k.clone().slice([src.clone()]);
                 let (first, second) = rotate_half_parts(k, cos, sin);
                 let (first, second) = (first.cast(dtype), second.cast(dtype));
+                self.merged_relocations += u64::from(!buf.merged_k.can_mut());
                 buf.merged_k.inplace(|m| {
                     m.slice_assign([dst.clone(), 0..kvh, 0..half], first)
                         .slice_assign([dst.clone(), 0..kvh, half..hd], second)
                 });
                 let v = buf.ring_v.clone().slice([src.clone()]);
-                write_rows(&mut buf.merged_v, dst.clone(), v);
+                self.merged_relocations += write_rows(&mut buf.merged_v, dst.clone(), v);
+            }
+        }
+        self.merged = Some(ctx.clone());
+        Ok(ctx)
+    }
+
+    /// [`merge`](Self::merge) with the window written by `gather` (one call per layer, one plan
+    /// per merge) instead of this crate's ops; `P` is copied as in `merge`.
+    ///
+    /// # Errors
+    /// [`CacheError::PrefixNotSet`]; [`CacheError::Gather`] if `gather` fails (the merged
+    /// buffers then hold zeros: they are rebuilt by every merge, the ring and prefix are intact).
+    pub fn merge_with<G: WindowGather>(&mut self, gather: &G) -> Result<MergedContext, CacheError> {
+        let prefix_valid = self.prefix_or_err()?.to_vec();
+        let window: Vec<Vec<bool>> = self.window_valid().iter().map(|f| f.to_vec()).collect();
+        let ctx = MergedContext::new(self.layout, &prefix_valid, window);
+        let (l, f) = (self.layout.prefix_len(), self.layout.frame_len());
+        let mut src = Vec::new();
+        let mut positions = Vec::new();
+        for (slots, first) in self.ring.logical_runs() {
+            src.extend(slots.start * f..slots.end * f);
+            positions.extend(
+                ctx.positions().frames[first..first + slots.len()]
+                    .iter()
+                    .flatten()
+                    .copied(),
+            );
+        }
+        let plan = if src.is_empty() {
+            None
+        } else {
+            let (cos, sin) = self.rope.cos_sin(&positions, &self.device);
+            Some(gather.plan(src, l, cos, sin).map_err(CacheError::Gather)?)
+        };
+        for buf in &mut self.layers {
+            if l > 0 {
+                self.merged_relocations +=
+                    write_rows(&mut buf.merged_k, 0..l, buf.prefix_k.clone())
+                        + write_rows(&mut buf.merged_v, 0..l, buf.prefix_v.clone());
+            }
+            let Some(plan) = &plan else { continue };
+            self.merged_relocations +=
+                u64::from(!buf.merged_k.can_mut()) + u64::from(!buf.merged_v.can_mut());
+            let (shape, dtype) = (buf.merged_k.shape(), buf.merged_k.dtype());
+            let (mk, mv) = (buf.merged_k.extract(), buf.merged_v.extract());
+            match gather.gather(plan, mk, mv, &buf.ring_k, &buf.ring_v) {
+                Ok((k, v)) => (buf.merged_k, buf.merged_v) = (k, v),
+                Err(e) => {
+                    for b in [&mut buf.merged_k, &mut buf.merged_v] {
+                        *b = Tensor::zeros(shape.clone(), (&self.device, dtype));
+                    }
+                    self.merged_relocations += 2;
+                    return Err(CacheError::Gather(e));
+                }
             }
         }
         self.merged = Some(ctx.clone());
@@ -472,8 +571,8 @@ impl KvCache {
         self.check_tensor("dynamic K", &k_rotated, s)?;
         self.check_tensor("dynamic V", &v, s)?;
         let buf = &mut self.layers[layer];
-        write_rows(&mut buf.merged_k, offset..offset + s, k_rotated);
-        write_rows(&mut buf.merged_v, offset..offset + s, v);
+        self.merged_relocations += write_rows(&mut buf.merged_k, offset..offset + s, k_rotated)
+            + write_rows(&mut buf.merged_v, offset..offset + s, v);
         Ok(())
     }
 
@@ -508,8 +607,8 @@ impl KvCache {
         self.check_tensor("dynamic V", &v, r)?;
         let rows = offset + start..offset + start + r;
         let buf = &mut self.layers[layer];
-        write_rows(&mut buf.merged_k, rows.clone(), k_rotated);
-        write_rows(&mut buf.merged_v, rows, v);
+        self.merged_relocations += write_rows(&mut buf.merged_k, rows.clone(), k_rotated)
+            + write_rows(&mut buf.merged_v, rows, v);
         Ok(())
     }
 
@@ -522,6 +621,8 @@ impl KvCache {
         let offset = self.merged_or_err("reset_dynamic")?.dynamic_offset();
         let rows = offset..offset + self.layout.dynamic_len();
         for buf in &mut self.layers {
+            self.merged_relocations +=
+                u64::from(!buf.merged_k.can_mut()) + u64::from(!buf.merged_v.can_mut());
             buf.merged_k.inplace(|b| b.slice_fill([rows.clone()], 0.0));
             buf.merged_v.inplace(|b| b.slice_fill([rows.clone()], 0.0));
         }
@@ -532,6 +633,16 @@ impl KvCache {
     /// stays the source of truth. Merged accessors fail until the next merge.
     pub fn split(&mut self) {
         self.merged = None;
+    }
+
+    /// How many writes into a merged buffer found it shared (a view still alive) and so replaced
+    /// it by a copy: the buffer moved to a new allocation. Zero while every view is dropped
+    /// before the next write, as documented. Work recorded against the buffers' addresses (a
+    /// captured denoising loop) must be recorded again when this changes. Precise where the
+    /// backend tracks uniqueness (flex, cubecl); burn-ndarray never reports a buffer unique, so
+    /// there every write counts.
+    pub fn merged_relocations(&self) -> u64 {
+        self.merged_relocations
     }
 
     /// One layer's active merged keys (rotated) and values, `[L + n·F + S, kv_heads, head_dim]`:
@@ -925,6 +1036,100 @@ mod tests {
         }
     }
 
+    /// A gather of the window with plain ops, one slice per ring row (not per run as `merge`).
+    struct RowGather {
+        fail: bool,
+    }
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("planted failure")]
+    struct Planted;
+
+    impl WindowGather for RowGather {
+        type Plan = (Vec<usize>, usize, Tensor<2>, Tensor<2>);
+
+        fn plan(
+            &self,
+            src: Vec<usize>,
+            dst: usize,
+            cos: Tensor<2>,
+            sin: Tensor<2>,
+        ) -> Result<Self::Plan, GatherError> {
+            Ok((src, dst, cos, sin))
+        }
+
+        fn gather(
+            &self,
+            (src, dst, cos, sin): &Self::Plan,
+            mut mk: Tensor<3>,
+            mut mv: Tensor<3>,
+            rk: &Tensor<3>,
+            rv: &Tensor<3>,
+        ) -> Result<(Tensor<3>, Tensor<3>), GatherError> {
+            if self.fail {
+                return Err(GatherError::new(Planted));
+            }
+            for (r, &row) in src.iter().enumerate() {
+                let (c, s) = (cos.clone().narrow(0, r, 1), sin.clone().narrow(0, r, 1));
+                let k = apply_rotate_half(rk.clone().narrow(0, row, 1), &c, &s);
+                let at = dst + r..dst + r + 1;
+                mk.inplace(|b| b.slice_assign([at.clone()], k));
+                let v = rv.clone().narrow(0, row, 1);
+                mv.inplace(|b| b.slice_assign([at], v));
+            }
+            Ok((mk, mv))
+        }
+    }
+
+    #[test]
+    fn merge_with_a_gather_equals_merge() {
+        for device in devices() {
+            let (l, f, n, s, layers) = (2, 3, 3, 2, 2);
+            let lay = layout(l, f, n, s, layers);
+            let mut a = KvCache::new(lay, 10000.0, DType::F32, &device).unwrap();
+            let mut b = KvCache::new(lay, 10000.0, DType::F32, &device).unwrap();
+            for c in [&mut a, &mut b] {
+                c.set_prefix(
+                    &per_layer(layers, l, 1.0, &device),
+                    &per_layer(layers, l, 2.0, &device),
+                    &[true, false],
+                )
+                .unwrap();
+            }
+            // Warm-up, full, wrapped (two runs), after an eviction.
+            for chunk in 0..6 {
+                let frame = per_layer(layers, f, 10.0 * chunk as f32, &device);
+                for c in [&mut a, &mut b] {
+                    c.push_frame(&frame, &frame, &[true, chunk % 2 == 0, true])
+                        .unwrap();
+                    if chunk == 4 {
+                        c.evict_oldest();
+                    }
+                }
+                let ctx_a = a.merge().unwrap();
+                let ctx_b = b.merge_with(&RowGather { fail: false }).unwrap();
+                assert_eq!(ctx_a, ctx_b);
+                for layer in 0..layers {
+                    let (ka, va) = a.merged_context_kv(layer).unwrap();
+                    let (kb, vb) = b.merged_context_kv(layer).unwrap();
+                    let bits =
+                        |t: Tensor<3>| host(t).iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(ka), bits(kb), "chunk {chunk} layer {layer} K");
+                    assert_eq!(bits(va), bits(vb), "chunk {chunk} layer {layer} V");
+                }
+                a.split();
+                b.split();
+            }
+            // A failing gather is a typed error; the cache stays usable.
+            let err = b.merge_with(&RowGather { fail: true }).unwrap_err();
+            assert!(matches!(err, CacheError::Gather(_)), "{err:?}");
+            assert!(b.merged_context().is_none());
+            let ctx = b.merge().unwrap();
+            let (k, _) = b.merged_kv(0).unwrap();
+            assert_eq!(k.dims(), [ctx.active_len(), KVH, HD]);
+        }
+    }
+
     #[test]
     fn buffers_are_written_in_place() {
         for device in devices() {
@@ -961,9 +1166,14 @@ mod tests {
             if device == Device::flex() {
                 assert!(c.buffers_exclusive());
                 // The check is live: an outstanding view makes the buffer shared.
+                assert_eq!(c.merged_relocations(), 0);
                 c.merge().unwrap();
                 let view = c.merged_kv(0).unwrap();
                 assert!(!c.buffers_exclusive());
+                // A write while the view lives copies layer 0's K and V: both buffers move.
+                c.write_dynamic(0, rows(s, 1.0, &device), rows(s, 2.0, &device))
+                    .unwrap();
+                assert_eq!(c.merged_relocations(), 2);
                 drop(view);
                 assert!(c.buffers_exclusive());
             }

@@ -130,8 +130,8 @@ pub mod positions;
 mod ring;
 pub mod rope;
 
-pub use error::CacheError;
-pub use kv::{CacheBytes, KvCache};
+pub use error::{CacheError, GatherError};
+pub use kv::{CacheBytes, KvCache, WindowGather};
 pub use layout::{CacheLayout, KvShape, Regions};
 pub use mask::{HistoryPolicy, Mask, MaskBuilder, Region, SuffixRule, Token, may_attend};
 pub use mask_tensor::mask_tensor;

@@ -211,6 +211,8 @@ pub(crate) struct Lockstep<M: StreamingModel> {
     sq_diff: Vec<f64>,
     max_abs_diff: Vec<f64>,
     bitwise_equal: Vec<bool>,
+    /// Each policy's actions of the last step, on the host.
+    last: Vec<Vec<f32>>,
     values: usize,
     steps: usize,
 }
@@ -240,6 +242,7 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
             sq_diff: vec![0.0; n],
             max_abs_diff: vec![0.0; n],
             bitwise_equal: vec![true; n],
+            last: vec![Vec::new(); n],
             values: 0,
             steps: 0,
         })
@@ -263,6 +266,7 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
             let timing = chunk.timing;
             let actions = host(chunk.actions)?;
             let chunk_ms = start.elapsed().as_secs_f64() * 1e3;
+            self.last[i].clone_from(&actions);
             if measured {
                 self.observe_ms[i].push(observed.time.as_secs_f64() * 1e3);
                 self.act_ms[i].push(timing.total.as_secs_f64() * 1e3);
@@ -284,6 +288,11 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
         self.values += oracle.map_or(0, |o| o.len());
         self.steps += 1;
         Ok(())
+    }
+
+    /// Policy `i`'s actions of the last step (`None` before the first).
+    pub(crate) fn last_actions(&self, i: usize) -> Option<Vec<f32>> {
+        self.last.get(i).filter(|a| !a.is_empty()).cloned()
     }
 
     /// Policy `i`'s measured chunks, frame to actions on the host (`observe` + `act` + the

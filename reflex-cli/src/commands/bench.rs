@@ -55,6 +55,10 @@ pub struct BenchArgs {
     /// unfused comparison on the GPU; the CPU always runs the plain ops).
     #[arg(long)]
     pub unfused: bool,
+    /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
+    /// graph is the default on `cuda`; the CPU never records).
+    #[arg(long)]
+    pub no_capture: bool,
     /// Where to run.
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     pub device: DeviceArg,
@@ -115,6 +119,10 @@ pub struct InferenceRow {
     pub act_stages_ms: StageMs,
     /// VLM frame encodes per chunk.
     pub encodes_per_chunk: f64,
+    /// Chunks whose loop ran as a replay of a recorded graph (warm-up included).
+    pub loop_replays: u64,
+    /// Whether the recorded loop is a device graph (`None`: nothing recorded).
+    pub loop_graph: Option<bool>,
     /// The policy's persistent buffers (ring, pinned prefix, merged buffer, raw frames).
     pub cache_bytes: usize,
     /// Mean squared error of every action value against Standard's.
@@ -278,7 +286,8 @@ fn go<M: StreamingModel + 'static>(
 ) -> Result<BenchReport> {
     let tokens = synthetic_prompt(args.text_tokens, s.vocab);
     let frame_len = model.frame_len(s.cameras, tokens.len());
-    let config = StreamConfig::new(args.window, 0, frame_len);
+    let capture = args.device == DeviceArg::Cuda && !args.no_capture;
+    let config = StreamConfig::new(args.window, 0, frame_len).with_capture_loop(capture);
     let chunk_size = model.geometry().chunk;
 
     // 1. Inference, the three strategies in lockstep on one stream (Standard is the oracle).
@@ -308,6 +317,8 @@ fn go<M: StreamingModel + 'static>(
             chunk_ms: lock.chunk_percentiles(i),
             act_stages_ms: lock.act_stages(i).into(),
             encodes_per_chunk: lock.encodes_per_chunk(i),
+            loop_replays: p.stats().loop_replays,
+            loop_graph: p.loop_graph(),
             cache_bytes: p.memory_report().total_bytes,
             mse_vs_oracle: lock.mse(i),
             max_abs_vs_oracle: lock.max_abs_diff(i),
@@ -342,7 +353,7 @@ fn go<M: StreamingModel + 'static>(
     let mut window_sweep = Vec::new();
     let mut progress = Progress::new(io, "N sweep", args.windows.len() as u64, Unit::Count);
     for (wi, &n) in args.windows.iter().enumerate() {
-        let cfg = StreamConfig::new(n, 0, frame_len);
+        let cfg = StreamConfig::new(n, 0, frame_len).with_capture_loop(capture);
         let mut lat = [Vec::new(), Vec::new()];
         let mut cache_bytes = 0;
         for (i, st) in [Strategy::Standard, Strategy::Reflex]
@@ -424,6 +435,15 @@ fn peak_rss() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// How the row's loops ran: op by op, or replays of a recorded graph (how many).
+fn loop_label(row: &InferenceRow) -> String {
+    match row.loop_graph {
+        None => "op by op".into(),
+        Some(true) => format!("CUDA graph, {} replays", row.loop_replays),
+        Some(false) => format!("recorded, {} re-runs", row.loop_replays),
+    }
+}
+
 fn p50(p: &Option<Percentiles>) -> f64 {
     p.as_ref().map_or(f64::NAN, |p| p.p50)
 }
@@ -447,14 +467,14 @@ pub fn markdown(r: &BenchReport) -> String {
     );
     let _ = writeln!(
         t,
-        "| strategy | chunk p50 / p95 (ms) | act p50 / p95 (ms) | act split: prefill / merge / prepare / denoise (mean ms) | observe p50 / p95 (ms) | frame encodes / chunk | cache memory | MSE vs oracle | max abs vs oracle |"
+        "| strategy | chunk p50 / p95 (ms) | act p50 / p95 (ms) | act split: prefill / merge / prepare / denoise (mean ms) | observe p50 / p95 (ms) | frame encodes / chunk | cache memory | MSE vs oracle | max abs vs oracle | loop |"
     );
-    let _ = writeln!(t, "|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(t, "|---|---|---|---|---|---|---|---|---|---|");
     for row in &r.inference {
         let st = &row.act_stages_ms;
         let _ = writeln!(
             t,
-            "| {:?} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {} | {:.2} | {} | {:.3e} | {:.3e} |",
+            "| {:?} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {} | {:.2} | {} | {:.3e} | {:.3e} | {} |",
             row.strategy,
             p50_p95(&row.chunk_ms),
             p50_p95(&row.act_ms),
@@ -466,7 +486,8 @@ pub fn markdown(r: &BenchReport) -> String {
             row.encodes_per_chunk,
             human_bytes(row.cache_bytes as u64),
             row.mse_vs_oracle,
-            row.max_abs_vs_oracle
+            row.max_abs_vs_oracle,
+            loop_label(row)
         );
     }
     let _ = writeln!(

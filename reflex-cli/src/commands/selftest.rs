@@ -1,7 +1,8 @@
 //! `reflex selftest`: the same seeded random-weight model on `--device` and on the CPU f32
 //! oracle (flex), fed the same frames, state and noise. Per architecture and device dtype it
 //! compares one `sample_actions` chunk with the oracle's, and a Reflex stream (window N = 2,
-//! frames pushed past the window so the ring wraps) with a Standard stream on the device.
+//! frames pushed past the window so the ring wraps) with a Standard stream on the device, and
+//! the same Reflex stream with its loop captured (a CUDA graph on the GPU) with the plain one.
 //! Errors are relative to the oracle's largest |action|; exit 1 over the stated tolerance.
 
 use std::sync::Arc;
@@ -9,7 +10,7 @@ use std::time::Instant;
 
 use clap::Args;
 use reflex_models::Noise;
-use reflex_models::streaming::{Strategy, StreamConfig, StreamingModel};
+use reflex_models::streaming::{Frame, Strategy, StreamConfig, StreamingModel, StreamingPolicy};
 use serde::Serialize;
 
 use crate::checkpoint::AnyModel;
@@ -17,6 +18,7 @@ use crate::device::{DeviceArg, DtypeArg, dtype_name};
 use crate::error::{CliError, Result};
 use crate::sched::synthetic_prompt;
 use crate::stream::{Lockstep, Setup, kernels_label};
+use crate::tensors::host;
 use crate::{Io, emit, to_json};
 
 /// `reflex selftest`.
@@ -64,6 +66,12 @@ pub struct SelftestRow {
     pub chunk_rel: f64,
     /// max |Reflex − Standard| over the streamed chunks, both on the device, / max |oracle|.
     pub stream_rel: f64,
+    /// max |captured − plain| of Reflex's loop over the streamed chunks, / max |oracle|.
+    pub capture_rel: f64,
+    /// Chunks the captured policy replayed, and whether as a device graph.
+    pub capture_replays: u64,
+    /// Whether the captured loop was a device graph (`None`: nothing was recorded).
+    pub capture_graph: Option<bool>,
     /// The tolerance both relative errors are held to.
     pub tolerance: f64,
     /// Both within tolerance (and finite).
@@ -116,24 +124,32 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
                     0f64,
                     |m, d| if d.is_nan() { f64::NAN } else { m.max(d.abs()) },
                 );
-            let stream_max_abs = match model {
-                AnyModel::Pi(m) => stream_diff(Arc::new(m), &setup, &tokens, args.seed)?,
-                AnyModel::SmolVla(m) => stream_diff(Arc::new(m), &setup, &tokens, args.seed)?,
+            let (stream_max_abs, capture) = match model {
+                AnyModel::Pi(m) => stream_diffs(Arc::new(m), &setup, &tokens, args.seed)?,
+                AnyModel::SmolVla(m) => stream_diffs(Arc::new(m), &setup, &tokens, args.seed)?,
             };
             let tolerance = match dtype {
                 DtypeArg::F32 => args.tol_f32,
                 DtypeArg::Bf16 => args.tol_bf16,
             };
             let (chunk_rel, stream_rel) = (chunk_max_abs / scale, stream_max_abs / scale);
+            let capture_rel = capture.max_abs / scale;
+            // On a GPU the loop must really be a graph, replayed for the later chunks.
+            let capture_ok = capture_rel <= tolerance
+                && capture.replays == CAPTURE_REPLAYS
+                && (args.device != DeviceArg::Cuda || capture.graph == Some(true));
             rows.push(SelftestRow {
                 arch: arch.clone(),
                 dtype: dtype_name(dtype.burn()).to_string(),
                 chunk_max_abs,
                 chunk_rel,
                 stream_rel,
+                capture_rel,
+                capture_replays: capture.replays,
+                capture_graph: capture.graph,
                 tolerance,
                 // NaN compares false: a NaN anywhere fails.
-                pass: chunk_rel <= tolerance && stream_rel <= tolerance,
+                pass: chunk_rel <= tolerance && stream_rel <= tolerance && capture_ok,
                 device_s: t0.elapsed().as_secs_f64(),
             });
         }
@@ -158,48 +174,82 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
     }
 }
 
-/// Reflex vs Standard on the device over a wrapping window: max |difference|.
-fn stream_diff<M: StreamingModel + 'static>(
+/// What the captured loop check saw.
+struct CaptureDiff {
+    max_abs: f64,
+    replays: u64,
+    graph: Option<bool>,
+}
+
+/// Chunks of the streamed check (window 2: two warm-up layouts, then full).
+const STREAM_CHUNKS: usize = 7;
+/// Replays the captured policy must make: chunk 0 (one frame) and chunk 1 (the full window's
+/// first) run plain, chunk 2 records and replays, and so does every later one.
+const CAPTURE_REPLAYS: u64 = (STREAM_CHUNKS - 2) as u64;
+
+/// On the device, over a wrapping window: max |Reflex − Standard| (plain loops), and Reflex
+/// with its loop captured ([`StreamConfig::capture_loop`]) against the same plain Reflex.
+fn stream_diffs<M: StreamingModel + 'static>(
     model: Arc<M>,
     s: &Setup,
     tokens: &[u32],
     seed: u64,
-) -> Result<f64> {
+) -> Result<(f64, CaptureDiff)> {
     let frame_len = model.frame_len(s.cameras, tokens.len());
-    let mut lock = Lockstep::new(
-        &model,
-        StreamConfig::new(2, 0, frame_len),
-        &[Strategy::Standard, Strategy::Reflex],
-    )?;
+    let config = StreamConfig::new(2, 0, frame_len);
+    let mut lock = Lockstep::new(&model, config, &[Strategy::Standard, Strategy::Reflex])?;
+    let captured = StreamingPolicy::new(Arc::clone(&model), config.with_capture_loop(true))?;
     let device = model.device().clone();
-    for k in 0..4 {
+    let mut max_abs = 0f64;
+    for k in 0..STREAM_CHUNKS {
         let inputs = s.camera().frame(0.02 * k as f64, tokens, &device);
         let state = s.state(model.as_ref(), k);
-        lock.step(
-            &inputs,
-            k as u64,
-            state.as_ref(),
-            &Noise::Seeded(seed + k as u64),
-            false,
-        )?;
+        let noise = Noise::Seeded(seed + k as u64);
+        lock.step(&inputs, k as u64, state.as_ref(), &noise, false)?;
+        captured.observe(Frame::new(inputs, k as u64))?;
+        let got = host(captured.act(state.as_ref(), noise.clone())?.actions)?;
+        let plain = lock.last_actions(1).unwrap_or_default();
+        max_abs = got
+            .iter()
+            .zip(&plain)
+            .map(|(g, p)| f64::from(*g) - f64::from(*p))
+            .fold(
+                max_abs,
+                |m, d| if d.is_nan() { f64::NAN } else { m.max(d.abs()) },
+            );
+        if got.len() != plain.len() {
+            max_abs = f64::NAN;
+        }
     }
-    Ok(lock.max_abs_diff(1))
+    let capture = CaptureDiff {
+        max_abs,
+        replays: captured.stats().loop_replays,
+        graph: captured.loop_graph(),
+    };
+    Ok((lock.max_abs_diff(1), capture))
 }
 
 fn table(device: DeviceArg, kernels: &str, rows: &[SelftestRow]) -> String {
     let mut t = format!(
         "## selftest: {} ({kernels}) vs the CPU f32 oracle\n\n| arch | dtype | chunk max abs | chunk rel | \
-         Reflex vs Standard rel | tolerance | result | device s |\n|---|---|---|---|---|---|---|---|\n",
+         Reflex vs Standard rel | captured vs plain rel | tolerance | result | device s |\n|---|---|---|---|---|---|---|---|---|\n",
         device.name()
     );
     for r in rows {
         t += &format!(
-            "| {} | {} | {:.3e} | {:.3e} | {:.3e} | {:.1e} | {} | {:.1} |\n",
+            "| {} | {} | {:.3e} | {:.3e} | {:.3e} | {:.3e} ({}, {} replays) | {:.1e} | {} | {:.1} |\n",
             r.arch,
             r.dtype,
             r.chunk_max_abs,
             r.chunk_rel,
             r.stream_rel,
+            r.capture_rel,
+            match r.capture_graph {
+                Some(true) => "graph",
+                Some(false) => "re-run",
+                None => "none",
+            },
+            r.capture_replays,
             r.tolerance,
             if r.pass { "pass" } else { "FAIL" },
             r.device_s

@@ -7,6 +7,10 @@
 //! wall time over `iters`, the reported figure the median sample. Host launch overhead is part
 //! of every figure (this is what a non-captured loop pays).
 //!
+//! GEMM rows (`gemm`): burn's matmul on the projections' exact shapes (SigLIP and the VLM at
+//! prefill, the expert in the loop), `M×K · K×N`; both columns hold the same burn matmul (there
+//! is no fused variant), and `kernels_torch.py` times `torch.matmul` (cuBLAS) on the same shapes.
+//!
 //! Usage: `kernel-bench [--json PATH] [--md PATH] [--reps N] [--iters N]`
 
 mod shared;
@@ -95,6 +99,23 @@ impl Bench {
             f32_tensor(&c, [rows, half], &self.device),
             f32_tensor(&s, [rows, half], &self.device),
         )
+    }
+
+    /// burn's matmul at every projection shape of one Pi0 chunk (`GEMM_SHAPES`).
+    fn gemm(&mut self, dtype: DType) {
+        for &(what, m, k, n) in GEMM_SHAPES {
+            let x = self.t([m, k], 1.0, dtype);
+            let w = self.t([k, n], 0.03, dtype);
+            let us = self.time(|| x.clone().matmul(w.clone()));
+            let shape = format!("{what} {m}×{k}·{k}×{n}");
+            let tflops = 2.0 * (m * k * n) as f64 / us / 1e6;
+            println!(
+                "  {:<18} {shape:<30} {:<5} burn matmul {us:>9.1} µs   {tflops:.1} TFLOP/s",
+                "gemm",
+                dtype_name(dtype)
+            );
+            self.rows.push(("gemm".into(), shape, dtype, us, us));
+        }
     }
 
     fn run(&mut self, dtype: DType) {
@@ -306,6 +327,11 @@ fn main() {
                 .cloned()
                 .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()));
             println!("  PANIC: {}", msg.unwrap_or_default());
+        }
+        if let Err(e) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| bench.gemm(dtype)))
+        {
+            let msg = e.downcast_ref::<String>().cloned();
+            println!("  PANIC in gemm: {}", msg.unwrap_or_default());
         }
     }
     let mut table = String::from(

@@ -53,6 +53,13 @@ pub struct StreamConfig {
     /// `Observed::time` hold device time, not only the time to launch the work: GPU backends
     /// run asynchronously. Off by default (the CPU backends finish each op before returning).
     pub timed_stages: bool,
+    /// Record the chunk's work after the merge (the per-chunk head, `begin_chunk`, the masks,
+    /// every Euler step) once as a device graph ([`burn::tensor::capture`]) and replay it for
+    /// every later chunk of the same merged layout: on CUDA one graph launch replaces the loop's
+    /// thousands of kernel launches. The first chunk of a layout runs as usual, the second
+    /// records; a new layout, strategy, state length, thread or moved cache buffer records
+    /// again. Off by default; on the CPU backends a replay re-runs the same ops (same bits).
+    pub capture_loop: bool,
 }
 
 impl StreamConfig {
@@ -66,6 +73,7 @@ impl StreamConfig {
             history: HistoryPolicy::FrameLocal,
             steps: None,
             timed_stages: false,
+            capture_loop: false,
         }
     }
 
@@ -93,6 +101,12 @@ impl StreamConfig {
     /// With [`StreamConfig::timed_stages`] set.
     pub fn with_timed_stages(mut self, timed: bool) -> Self {
         self.timed_stages = timed;
+        self
+    }
+
+    /// With [`StreamConfig::capture_loop`] set.
+    pub fn with_capture_loop(mut self, capture: bool) -> Self {
+        self.capture_loop = capture;
         self
     }
 

@@ -157,9 +157,11 @@
 //!   and noise) are checked before anything changes.
 
 mod ablation;
+mod captured;
 mod config;
 mod encode;
 mod error;
+mod gather;
 mod model;
 mod policy;
 mod report;

@@ -127,8 +127,8 @@ fn check_state_values(state: &Tensor<1>, max: usize) -> Result<()> {
 /// through a [`SuffixAttention`] hook.
 ///
 /// `Send + Sync`: the perception thread encodes frames while the policy thread denoises, both
-/// through `&self`.
-pub trait StreamingModel: Send + Sync {
+/// through `&self`. `'static`: a captured loop holds the model for as long as its graph lives.
+pub trait StreamingModel: Send + Sync + 'static {
     /// The per-chunk, timestep-independent work every denoising step of a chunk reuses.
     type ChunkState;
 

@@ -10,6 +10,7 @@ use reflex_cache::{
     mask_tensor,
 };
 
+use super::captured::{CapturedLoop, LoopFn, LoopInputs, LoopKey};
 use super::encode::{Encoded, Older, Prefix, encode_frame, encode_prefix, encode_window};
 use super::error::StreamError;
 use super::report::{ActTiming, Chunk, MemoryReport, Observed, PolicyStats};
@@ -102,7 +103,18 @@ pub struct StreamingPolicy<M: StreamingModel> {
     observe_lock: Mutex<()>,
     /// Serialises `act` (one merged buffer).
     act_lock: Mutex<()>,
-    state: Mutex<State>,
+    /// The captured loop (`capture_loop`); declared before `state` so that it drops first.
+    captured: Mutex<LoopSlot>,
+    /// Shared with a captured loop's closure, which reads and writes the merged buffers.
+    state: Arc<Mutex<State>>,
+}
+
+/// The last chunk's loop key and the recorded loop, if any.
+#[derive(Default)]
+struct LoopSlot {
+    /// The key of the last chunk that ran unrecorded: a second chunk with it records.
+    seen: Option<LoopKey>,
+    recorded: Option<CapturedLoop>,
 }
 
 impl<M: StreamingModel> std::fmt::Debug for StreamingPolicy<M> {
@@ -156,7 +168,8 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             steps,
             observe_lock: Mutex::new(()),
             act_lock: Mutex::new(()),
-            state: Mutex::new(State {
+            captured: Mutex::new(LoopSlot::default()),
+            state: Arc::new(Mutex::new(State {
                 cache,
                 prefix,
                 window: VecDeque::with_capacity(config.max_frames),
@@ -165,7 +178,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
                 stats: PolicyStats::default(),
                 #[cfg(test)]
                 shared_writes: 0,
-            }),
+            })),
         })
     }
 
@@ -220,6 +233,16 @@ impl<M: StreamingModel> StreamingPolicy<M> {
     /// `seq_id`s of the frames in the window, oldest first.
     pub fn window(&self) -> Vec<u64> {
         lock(&self.state).window.iter().map(|f| f.seq_id).collect()
+    }
+
+    /// `Some(true)` while a recorded loop replays as one device graph, `Some(false)` while it
+    /// replays by re-running its ops (a backend without graphs), `None` when none is recorded
+    /// ([`StreamConfig::capture_loop`]).
+    pub fn loop_graph(&self) -> Option<bool> {
+        lock(&self.captured)
+            .recorded
+            .as_ref()
+            .map(CapturedLoop::is_hardware)
     }
 
     /// Tests: `D` writes so far that would have copied a shared buffer (flex only).
@@ -459,7 +482,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
 
         // The merge: the window this chunk sees is fixed here.
         let t = Instant::now();
-        let (merged, frames, drift, context) = {
+        let (merged, frames, drift) = {
             let mut st = lock(&self.state);
             let (frames, drift) = match &fresh {
                 Some((encoded, frames)) => {
@@ -473,16 +496,14 @@ impl<M: StreamingModel> StreamingPolicy<M> {
                     (st.window.iter().map(|f| f.seq_id).collect(), drift)
                 }
             };
-            let merged = st.cache.merge()?;
+            let merged = super::gather::merge(&mut st.cache)?;
             st.cache.reset_dynamic()?;
-            let context = merged_rows(&st.cache, &merged, 0)?;
-            (merged, frames, drift, context)
+            (merged, frames, drift)
         };
         let settled = self.settle();
         let merge = t.elapsed();
 
-        let result =
-            settled.and_then(|()| self.denoise(model, state, x, strategy, &merged, context));
+        let result = settled.and_then(|()| self.denoise(state, x, strategy, &merged));
         // split_caches: the merged buffer is free again, the ring stays the source of truth.
         let mut st = lock(&self.state);
         st.cache.split();
@@ -504,58 +525,105 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         })
     }
 
-    /// The per-chunk work and the Euler loop over the merged buffer. `context` holds views of
-    /// the merged `P`/window rows; it is consumed (dropped) before the loop so that every `D`
-    /// write lands in place.
+    /// The per-chunk work and the Euler loop over the merged buffer, as recorded graph replays
+    /// when [`StreamConfig::capture_loop`] is on and the key was seen before, else directly.
+    /// Returns the actions and the prepare / loop times (a replay's time is all loop).
     fn denoise(
         &self,
-        model: &M,
         state: Option<&Tensor<1>>,
         x: Tensor<2>,
         strategy: Strategy,
         merged: &MergedContext,
-        context: Context,
     ) -> Result<(Tensor<2>, Duration, Duration), StreamError> {
-        let t = Instant::now();
-        let head = model.head_rows();
-        let head_kv = model.chunk_head(state, &context, merged.first_dynamic_position())?;
-        drop(context);
-        let context = {
-            let mut st = lock(&self.state);
-            if let Some(rows) = head_kv {
-                for (l, kv) in rows.into_iter().enumerate() {
-                    st.cache.write_dynamic_rows(l, 0, kv.k, kv.v)?;
-                }
-            }
-            merged_rows(&st.cache, merged, head)?
+        let model = self.model.as_ref();
+        let plain = |x| {
+            chunk_loop(
+                model,
+                &self.state,
+                &self.layout,
+                self.steps,
+                strategy,
+                merged,
+                x,
+                state,
+                &|| self.settle(),
+            )
         };
-        let chunk = model.begin_chunk(state, &context)?;
-        drop(context);
-        let mask = mask_tensor(
-            &expert_mask(&self.layout, merged, model, head)?,
-            model.device(),
-        );
-        self.settle()?;
-        let prepare = t.elapsed();
-
-        let t = Instant::now();
-        let first = merged.first_dynamic_position() + head;
-        let (dt, times) = euler_times(self.steps);
-        let mut attend = MergedAttention {
-            state: &self.state,
-            mask,
-            head_rows: head,
-            write: true,
-        };
-        let mut x = x;
-        for (k, t) in times.into_iter().enumerate() {
-            // NaiveCache: D's K/V from the first step stay for every later step.
-            attend.write = k == 0 || strategy != Strategy::NaiveCache;
-            let v = model.step(&x, t, &chunk, first, &mut attend)?;
-            x = x + v.mul_scalar(dt);
+        if !self.config.capture_loop {
+            return plain(x);
         }
-        self.settle()?;
-        Ok((x, prepare, t.elapsed()))
+        let key = LoopKey {
+            strategy,
+            merged: merged.clone(),
+            state_len: state.map(|s| s.dims()[0]),
+            steps: self.steps,
+            relocations: lock(&self.state).cache.merged_relocations(),
+            thread: std::thread::current().id(),
+        };
+        let mut slot = lock(&self.captured);
+        let t = Instant::now();
+        if let Some(rec) = slot.recorded.as_mut().filter(|r| r.key == key)
+            && let Some(actions) = rec.replay(x.clone(), state)
+        {
+            lock(&self.state).stats.loop_replays += 1;
+            self.settle()?;
+            return Ok((actions, Duration::ZERO, t.elapsed()));
+        }
+        slot.recorded = None;
+        if slot.seen.as_ref() != Some(&key) {
+            slot.seen = Some(key);
+            return plain(x);
+        }
+        // Second chunk of this key: record, then replay for this chunk's actions.
+        let inputs = Arc::new(Mutex::new(LoopInputs::copy_of(&x, state)));
+        let run: LoopFn = {
+            let (model, shared, inputs) = (
+                Arc::clone(&self.model),
+                Arc::clone(&self.state),
+                Arc::clone(&inputs),
+            );
+            let (layout, steps, merged) = (self.layout, self.steps, merged.clone());
+            Box::new(move || {
+                let (x, s) = {
+                    let i = lock(&inputs);
+                    (i.x.clone(), i.state.clone())
+                };
+                // No device waits inside a recording (a sync aborts it).
+                let quiet = || Ok(());
+                chunk_loop(
+                    model.as_ref(),
+                    &shared,
+                    &layout,
+                    steps,
+                    strategy,
+                    &merged,
+                    x,
+                    s.as_ref(),
+                    &quiet,
+                )
+                .ok()
+                .map(|(x, _, _)| x)
+            })
+        };
+        let recorded = CapturedLoop::record(key, inputs, run, model.device())
+            .and_then(|mut rec| rec.replay(x.clone(), state).map(|a| (rec, a)));
+        match recorded {
+            Some((rec, actions)) => {
+                {
+                    let mut st = lock(&self.state);
+                    st.stats.loop_captures += 1;
+                    st.stats.loop_replays += 1;
+                }
+                slot.recorded = Some(rec);
+                self.settle()?;
+                Ok((actions, Duration::ZERO, t.elapsed()))
+            }
+            // The recording's run failed: the plain path reports why.
+            None => {
+                slot.seen = None;
+                plain(x)
+            }
+        }
     }
 
     /// Waits for the device when stages are timed ([`StreamConfig::timed_stages`]).
@@ -565,6 +633,63 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         }
         Ok(())
     }
+}
+
+/// The per-chunk work over the merged buffer (the model's head rows of `D`, `begin_chunk`, the
+/// expert mask) and the Euler loop from `x` (t = 1) to t = 0, every step writing `D` and
+/// attending the merged active rows; `settle` after each timed stage. Returns the actions and
+/// the prepare / loop times. Reads and writes the cache only through `shared`, so a captured
+/// loop runs exactly this.
+#[allow(clippy::too_many_arguments)]
+fn chunk_loop<M: StreamingModel>(
+    model: &M,
+    shared: &Mutex<State>,
+    layout: &CacheLayout,
+    steps: usize,
+    strategy: Strategy,
+    merged: &MergedContext,
+    x: Tensor<2>,
+    state: Option<&Tensor<1>>,
+    settle: &dyn Fn() -> Result<(), StreamError>,
+) -> Result<(Tensor<2>, Duration, Duration), StreamError> {
+    let t = Instant::now();
+    let head = model.head_rows();
+    let context = merged_rows(&lock(shared).cache, merged, 0)?;
+    let head_kv = model.chunk_head(state, &context, merged.first_dynamic_position())?;
+    drop(context);
+    let context = {
+        let mut st = lock(shared);
+        if let Some(rows) = head_kv {
+            for (l, kv) in rows.into_iter().enumerate() {
+                st.cache.write_dynamic_rows(l, 0, kv.k, kv.v)?;
+            }
+        }
+        merged_rows(&st.cache, merged, head)?
+    };
+    let chunk = model.begin_chunk(state, &context)?;
+    drop(context);
+    let mask = mask_tensor(&expert_mask(layout, merged, model, head)?, model.device());
+    settle()?;
+    let prepare = t.elapsed();
+
+    let t = Instant::now();
+    let first = merged.first_dynamic_position() + head;
+    let (dt, times) = euler_times(steps);
+    let mut attend = MergedAttention {
+        state: shared,
+        mask,
+        head_rows: head,
+        write: true,
+    };
+    let mut x = x;
+    for (k, t) in times.into_iter().enumerate() {
+        // NaiveCache: D's K/V from the first step stay for every later step.
+        attend.write = k == 0 || strategy != Strategy::NaiveCache;
+        let v = model.step(&x, t, &chunk, first, &mut attend)?;
+        x = x + v.mul_scalar(dt);
+    }
+    settle()?;
+    Ok((x, prepare, t.elapsed()))
 }
 
 /// Views of the merged buffer's first `context_len + extra` rows of every layer (the `P` and

@@ -88,6 +88,10 @@ pub struct PolicyStats {
     pub frame_encodes: u64,
     /// Chunks produced.
     pub acts: u64,
+    /// Chunk loops recorded as a device graph ([`StreamConfig::capture_loop`](super::StreamConfig::capture_loop)).
+    pub loop_captures: u64,
+    /// Chunks whose loop ran as a replay of a recorded graph (the recording chunk included).
+    pub loop_replays: u64,
 }
 
 /// Bytes held per region of the policy's state (persistent buffers only; the transient

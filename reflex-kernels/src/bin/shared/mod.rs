@@ -26,6 +26,32 @@ pub const DYN: usize = 51;
 /// One frame: 2 cameras × 256 image tokens + 48 text tokens.
 pub const FRAME: usize = 2 * 256 + 48;
 
+/// SigLIP so400m width and MLP width; image tokens of one frame (2 cameras × 256).
+pub const SIGLIP: usize = 1152;
+/// SigLIP MLP width.
+pub const SIGLIP_MLP: usize = 4304;
+/// Image tokens of one frame.
+pub const IMAGE_TOKENS: usize = 2 * 256;
+
+/// Every projection GEMM of one Pi0 chunk, `(what, M, K, N)`: `[M, K] · [K, N]`. Prefill (one
+/// frame): SigLIP per layer ×27, the projector, Gemma 2B per layer ×18 (gate/up packed); the
+/// loop: the expert per layer ×18 per flow step.
+pub const GEMM_SHAPES: &[(&str, usize, usize, usize)] = &[
+    ("siglip qkvo", IMAGE_TOKENS, SIGLIP, SIGLIP),
+    ("siglip fc1", IMAGE_TOKENS, SIGLIP, SIGLIP_MLP),
+    ("siglip fc2", IMAGE_TOKENS, SIGLIP_MLP, SIGLIP),
+    ("projector", IMAGE_TOKENS, SIGLIP, VLM),
+    ("vlm q/o", FRAME, VLM, HEADS * HEAD_DIM),
+    ("vlm k/v", FRAME, VLM, HEAD_DIM),
+    ("vlm gate_up", FRAME, VLM, 2 * VLM_MLP),
+    ("vlm down", FRAME, VLM_MLP, VLM),
+    ("expert q", DYN, EXPERT, HEADS * HEAD_DIM),
+    ("expert k/v", DYN, EXPERT, HEAD_DIM),
+    ("expert o", DYN, HEADS * HEAD_DIM, EXPERT),
+    ("expert gate_up", DYN, EXPERT, 2 * EXPERT_MLP),
+    ("expert down", DYN, EXPERT_MLP, EXPERT),
+];
+
 /// The dtype's name in tables.
 pub fn dtype_name(dtype: DType) -> &'static str {
     match dtype {

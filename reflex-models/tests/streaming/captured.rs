@@ -1,0 +1,114 @@
+//! The captured chunk loop (`StreamConfig::capture_loop`): on the CPU backends a replay re-runs
+//! the recorded closure, so these check the bookkeeping around it: each chunk's noise and state
+//! reach the loop through the refreshed input buffers (a stale input gives another chunk's
+//! actions), a layout change records again, and the actions are bitwise the plain loop's.
+
+use std::sync::Arc;
+
+use burn::prelude::*;
+use reflex_models::streaming::{Strategy, StreamStep, StreamingPolicy};
+
+use crate::fixtures::*;
+
+/// A stream whose frames all keep the first frame's pad masks (a robot's cameras and prompt
+/// padding do not change from frame to frame; the synthetic stream varies them, and a new
+/// validity pattern is a new merged layout).
+fn steady_stream<M: Dense>(model: &M, len: usize, seed: u64) -> Vec<StreamStep> {
+    let mut steps = stream(model, len, seed);
+    let (images, tokens) = (
+        steps[0].frame.inputs.image_masks.clone(),
+        steps[0].frame.inputs.token_masks.clone(),
+    );
+    for s in &mut steps {
+        s.frame.inputs.image_masks.clone_from(&images);
+        s.frame.inputs.token_masks.clone_from(&tokens);
+    }
+    steps
+}
+
+fn captured_equals_plain<M: Dense + 'static>(name: &str, model: Arc<M>, strategy: Strategy) {
+    let n = 2;
+    let cfg = config(model.as_ref(), n, 0).with_strategy(strategy);
+    let plain = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
+    let captured = StreamingPolicy::new(Arc::clone(&model), cfg.with_capture_loop(true)).unwrap();
+    let steps = steady_stream(model.as_ref(), 3 * n + 2, 7);
+    let mut previous: Option<Tensor<2>> = None;
+    for (i, s) in steps.iter().enumerate() {
+        plain.observe(s.frame.clone()).unwrap();
+        captured.observe(s.frame.clone()).unwrap();
+        let p = plain.act(s.state.as_ref(), s.noise.clone()).unwrap();
+        let c = captured.act(s.state.as_ref(), s.noise.clone()).unwrap();
+        assert_bitwise(
+            &c.actions,
+            &p.actions,
+            &format!("{name} {strategy:?} chunk {i}: captured vs plain"),
+        );
+        // Fresh noise every chunk: a loop fed stale inputs would repeat the last chunk.
+        if let Some(prev) = &previous {
+            assert!(
+                max_abs_diff(prev, &c.actions) > 0.0,
+                "{name} chunk {i}: repeated"
+            );
+        }
+        previous = Some(c.actions);
+    }
+    // Chunks 0..n-1 fill the window (a new layout each; chunk n - 1 is the full window's first,
+    // plain); chunk n records, and it and every later one replay.
+    let stats = captured.stats();
+    assert_eq!(stats.loop_captures, 1, "{name}: one recording");
+    assert_eq!(stats.loop_replays, (steps.len() - n) as u64, "{name}");
+    assert_eq!(
+        captured.loop_graph(),
+        Some(false),
+        "CPU: replays re-run the ops"
+    );
+    assert_eq!(plain.stats().loop_captures, 0);
+    assert_eq!(plain.loop_graph(), None);
+}
+
+#[test]
+fn captured_loop_is_bitwise_the_plain_loop() {
+    let device = Device::flex();
+    captured_equals_plain("pi0", load_pi("pi0", &device), Strategy::Reflex);
+    captured_equals_plain("pi05", load_pi("pi05", &device), Strategy::Reflex);
+    captured_equals_plain("smolvla", load_smolvla(&device), Strategy::Reflex);
+    captured_equals_plain("pi0", load_pi("pi0", &device), Strategy::Standard);
+    captured_equals_plain("pi0", load_pi("pi0", &device), Strategy::NaiveCache);
+}
+
+#[test]
+fn a_new_layout_or_strategy_records_again() {
+    let device = Device::flex();
+    let model = load_pi("pi0", &device);
+    let cfg = config(model.as_ref(), 1, 0).with_capture_loop(true);
+    let p = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
+    let steps = steady_stream(model.as_ref(), 8, 3);
+    let act = |i: usize| {
+        p.observe(steps[i].frame.clone()).unwrap();
+        p.act(steps[i].state.as_ref(), steps[i].noise.clone())
+            .unwrap()
+    };
+    act(0);
+    act(1);
+    assert_eq!(p.stats().loop_captures, 1);
+    p.set_strategy(Strategy::NaiveCache).unwrap();
+    act(2); // a new key: plain
+    assert_eq!(p.stats().loop_captures, 1);
+    act(3); // seen once: records
+    assert_eq!(p.stats().loop_captures, 2);
+    // A state of another length is another key.
+    let short = steps[4].state.as_ref().map(|s| s.clone().narrow(0, 0, 3));
+    p.observe(steps[4].frame.clone()).unwrap();
+    p.act(short.as_ref(), steps[4].noise.clone()).unwrap();
+    p.observe(steps[5].frame.clone()).unwrap();
+    p.act(short.as_ref(), steps[5].noise.clone()).unwrap();
+    assert_eq!(p.stats().loop_captures, 3);
+    assert_eq!(p.stats().loop_replays, 3);
+    // Another validity pattern is another layout: plain again.
+    let mut frame = steps[6].frame.clone();
+    let last = frame.inputs.token_masks.len() - 1;
+    frame.inputs.token_masks[last] = !frame.inputs.token_masks[last];
+    p.observe(frame).unwrap();
+    p.act(short.as_ref(), steps[6].noise.clone()).unwrap();
+    assert_eq!(p.stats().loop_replays, 3);
+}
