@@ -13,11 +13,20 @@
 //! compared chunk, when `max|a − a_f32| / max|a_f32|` exceeds `--rel-bound`. "Max stable
 //! chunks" counts the chunks before the first unstable one.
 //!
-//! The decoder norms keep f32 statistics (`reflex-norm`): reflex-norm has no bf16-statistics
-//! mode, so only the f32-statistics variant runs here (see reflex-norm's crate docs).
+//! `--stats` picks the decoder norms' statistics of the bf16 model
+//! ([`PiModel::set_norm_statistics`], every norm of the VLM and the expert): `f32` (the
+//! models' default: PI0's RMSNorm is then the "f32 norm only" variant, PI0.5's adaptive norm the
+//! adaptive one), `bf16` (`NormStatistics::ActivationDtype`: every op of the norm in bf16, the
+//! "statistics in bf16" variant, reflex-norm's `rms_norm_activation_dtype`) or `both` (one run
+//! each). The f32 reference model always keeps f32 statistics.
+//!
+//! Before each run a microbenchmark times one norm call in isolation on the model's shapes
+//! (the expert's first input norm on the suffix rows `[H (+1 state token for PI0), width]`, and
+//! the VLM's first input norm on one frame's rows), bf16 activations, f32 against bf16
+//! statistics, rounds interleaved; the median round is reported in µs per call.
 //!
 //! ```text
-//! cargo run -p reflex-models --example stability_expert -- --model pi05 --chunks 2000
+//! cargo run --release -p reflex-models --example stability_expert -- --model both --stats both --chunks 2000
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -26,15 +35,17 @@ use std::time::{Duration, Instant};
 
 use burn::prelude::*;
 use burn::tensor::{DType, TensorData};
+use reflex_models::nn::decoder::DecoderNorm;
 use reflex_models::streaming::synthetic::synthetic_frame;
 use reflex_models::streaming::{Frame, StreamConfig, StreamingModel, StreamingPolicy};
-use reflex_models::{LeRobotPiConfig, LoadOptions, Noise, PiArch, PiModel};
+use reflex_models::{LeRobotPiConfig, LoadOptions, Noise, NormStatistics, PiArch, PiModel};
 
 const USAGE: &str = "\
 stability_expert: bf16 long-horizon stability of the real PI0 / PI0.5 expert (fixture checkpoints)
 
 options:
   --model pi05|pi0|both   which fixture checkpoint(s) (default pi05)
+  --stats f32|bf16|both   norm statistics of the bf16 model (default both)
   --chunks N              chunks to stream per model, 1..=1000000 (default 2000)
   --pi0-chunks N          chunks for pi0 when --model both (default: --chunks)
   --compare-every K       compare with the f32 model every K chunks (default 10)
@@ -43,10 +54,13 @@ options:
   --cameras C             cameras per frame (default 2)
   --rel-bound B           rel. error above which a chunk is unstable (default 0.25)
   --seed S                base seed of frames and noise (default 0)
+  --bench-iters N         norm calls per microbenchmark round, 9 rounds (default 2000; 0: skip)
   --help                  this text";
 
 struct Args {
     models: Vec<&'static str>,
+    stats: Vec<NormStatistics>,
+    bench_iters: usize,
     chunks: usize,
     pi0_chunks: Option<usize>,
     every: usize,
@@ -60,6 +74,8 @@ struct Args {
 fn parse() -> Result<Args, String> {
     let mut a = Args {
         models: vec!["pi05"],
+        stats: vec![NormStatistics::F32, NormStatistics::ActivationDtype],
+        bench_iters: 2000,
         chunks: 2000,
         pi0_chunks: None,
         every: 10,
@@ -86,6 +102,15 @@ fn parse() -> Result<Args, String> {
                     other => return Err(format!("--model {other}: pi05, pi0 or both")),
                 }
             }
+            "--stats" => {
+                a.stats = match value.as_str() {
+                    "f32" => vec![NormStatistics::F32],
+                    "bf16" => vec![NormStatistics::ActivationDtype],
+                    "both" => vec![NormStatistics::F32, NormStatistics::ActivationDtype],
+                    other => return Err(format!("--stats {other}: f32, bf16 or both")),
+                }
+            }
+            "--bench-iters" => a.bench_iters = num(&value)?,
             "--chunks" => a.chunks = num(&value)?,
             "--pi0-chunks" => a.pi0_chunks = Some(num(&value)?),
             "--compare-every" => a.every = num(&value)?,
@@ -172,8 +197,76 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
+fn stats_name(s: NormStatistics) -> &'static str {
+    match s {
+        NormStatistics::F32 => "f32 stats",
+        NormStatistics::ActivationDtype => "bf16 stats",
+    }
+}
+
+/// Median µs per call of each norm over interleaved rounds (round 0 is the warm-up). Each call
+/// reads one element back, which forces the computation and costs every variant the same.
+fn time_norms(norms: &[DecoderNorm], x: &Tensor<2>, cond: &Tensor<2>, iters: usize) -> Vec<f64> {
+    const ROUNDS: usize = 9;
+    let mut per_round = vec![Vec::with_capacity(ROUNDS); norms.len()];
+    let mut sink = 0.0f32;
+    for round in 0..=ROUNDS {
+        for (i, n) in norms.iter().enumerate() {
+            let t0 = Instant::now();
+            for _ in 0..iters {
+                let (y, _) = n.forward(x.clone(), Some(cond)).expect("norm");
+                sink += host(y.slice([0..1, 0..1]))[0];
+            }
+            if round > 0 {
+                per_round[i].push(t0.elapsed().as_secs_f64() * 1e6 / iters as f64);
+            }
+        }
+    }
+    std::hint::black_box(sink);
+    per_round
+        .into_iter()
+        .map(|mut r| {
+            r.sort_by(f64::total_cmp);
+            quantile(&r, 0.5)
+        })
+        .collect()
+}
+
+/// µs per call of `norm` with f32 and with bf16 statistics, on bf16 `[rows, width]`
+/// activations (N(0, 1) · 3) and a bf16 condition when adaptive.
+fn bench_norm(norm: &DecoderNorm, rows: usize, iters: usize, device: &Device) -> [f64; 2] {
+    let mut f32s = norm.clone();
+    f32s.set_statistics(NormStatistics::F32);
+    let mut bf16s = norm.clone();
+    bf16s.set_statistics(NormStatistics::ActivationDtype);
+    let (width, cond_dim) = match &norm.kind {
+        reflex_models::nn::decoder::DecoderNormKind::Rms(n) => (n.d_model(), 1),
+        reflex_models::nn::decoder::DecoderNormKind::Adaptive(n) => (n.d_model(), n.cond_dim()),
+    };
+    let x = noise_tensor(7, [rows, width], 3.0, device);
+    let cond = noise_tensor(8, [1, cond_dim], 1.0, device);
+    let t = time_norms(&[f32s, bf16s], &x, &cond, iters.max(1));
+    [t[0], t[1]]
+}
+
+fn noise_tensor(seed: u64, shape: [usize; 2], scale: f32, device: &Device) -> Tensor<2> {
+    let v: Vec<f32> = reflex_models::noise::gaussian(seed, shape[0] * shape[1])
+        .into_iter()
+        .map(|x| x * scale)
+        .collect();
+    let t: Tensor<2> = Tensor::from_data(TensorData::new(v, shape), (device, DType::F32));
+    t.cast(DType::BF16)
+}
+
 struct Row {
     model: &'static str,
+    stats: NormStatistics,
+    /// Expert norm µs per call: f32 stats, bf16 stats.
+    expert_us: [f64; 2],
+    /// VLM norm µs per call: f32 stats, bf16 stats.
+    vlm_us: [f64; 2],
+    expert_rows: usize,
+    vlm_rows: usize,
     chunks: usize,
     stable: usize,
     nonfinite: usize,
@@ -185,9 +278,18 @@ struct Row {
     wall: Duration,
 }
 
-fn run(name: &'static str, chunks: usize, args: &Args) -> Result<Row, String> {
+fn run(
+    name: &'static str,
+    stats: NormStatistics,
+    chunks: usize,
+    args: &Args,
+) -> Result<Row, String> {
     let device = Device::flex();
-    let (bf16, notes) = load(name, &device, DType::BF16)?;
+    let (mut bf16, notes) = load(name, &device, DType::BF16)?;
+    bf16.set_norm_statistics(stats);
+    if bf16.norm_statistics() != Some(stats) {
+        return Err(format!("{name}: norm statistics not set to {stats:?}"));
+    }
     let (f32m, _) = load(name, &device, DType::F32)?;
     for n in &notes {
         eprintln!("[{name}] loader: {n}");
@@ -202,6 +304,31 @@ fn run(name: &'static str, chunks: usize, args: &Args) -> Result<Row, String> {
     }
     let geometry = StreamingModel::geometry(&bf16);
     let f = StreamConfig::frame_len_for(&bf16, args.cameras, args.text);
+    // The norm microbenchmark on the model's shapes: the expert's suffix (PI0 adds the state
+    // token) and one frame of the VLM.
+    let expert_rows = geometry.chunk + usize::from(geometry.max_state_dim > 0);
+    let pg = &bf16.paligemma_with_expert;
+    let (expert_us, vlm_us) = if args.bench_iters > 0 {
+        let e = bench_norm(
+            &pg.gemma_expert.layers[0].input_layernorm,
+            expert_rows,
+            args.bench_iters,
+            &device,
+        );
+        let v = bench_norm(
+            &pg.paligemma.language_model.layers[0].input_layernorm,
+            f,
+            args.bench_iters,
+            &device,
+        );
+        eprintln!(
+            "[{name}] norm µs/call f32 / bf16 stats: expert [{expert_rows} rows] {:.2} / {:.2}, vlm [{f} rows] {:.2} / {:.2}",
+            e[0], e[1], v[0], v[1]
+        );
+        (e, v)
+    } else {
+        ([f64::NAN; 2], [f64::NAN; 2])
+    };
     let config = StreamConfig::new(args.frames, 0, f);
     let p16 = StreamingPolicy::new(Arc::new(bf16), config).map_err(|e| e.to_string())?;
     let p32 = StreamingPolicy::new(Arc::new(f32m), config).map_err(|e| e.to_string())?;
@@ -211,6 +338,11 @@ fn run(name: &'static str, chunks: usize, args: &Args) -> Result<Row, String> {
     let (every, n) = (args.every, args.frames);
     let mut row = Row {
         model: name,
+        stats,
+        expert_us,
+        vlm_us,
+        expert_rows,
+        vlm_rows: f,
         chunks,
         stable: 0,
         nonfinite: 0,
@@ -300,7 +432,8 @@ fn run(name: &'static str, chunks: usize, args: &Args) -> Result<Row, String> {
         }
         if (k + 1) % 500 == 0 {
             eprintln!(
-                "[{name}] {} chunks, {:.1} s, stable {}, last rel {:.3e}",
+                "[{name}, {}] {} chunks, {:.1} s, stable {}, last rel {:.3e}",
+                stats_name(stats),
                 k + 1,
                 start.elapsed().as_secs_f64(),
                 row.stable,
@@ -323,23 +456,31 @@ fn main() {
             std::process::exit(2);
         }
     };
+    let total = Instant::now();
     let mut rows = Vec::new();
     for &m in &args.models {
         let chunks = match m {
             "pi0" => args.pi0_chunks.unwrap_or(args.chunks),
             _ => args.chunks,
         };
-        match run(m, chunks, &args) {
-            Ok(r) => rows.push(r),
-            Err(e) => {
-                eprintln!("{m}: {e}");
-                std::process::exit(1);
+        for &stats in &args.stats {
+            match run(m, stats, chunks, &args) {
+                Ok(r) => rows.push(r),
+                Err(e) => {
+                    eprintln!("{m} ({}): {e}", stats_name(stats));
+                    std::process::exit(1);
+                }
             }
         }
     }
     println!(
-        "N = {} frames, {} cameras, {} text tokens, f32 comparison every {} chunks, rel. bound {}\n",
-        args.frames, args.cameras, args.text, args.every, args.bound
+        "N = {} frames, {} cameras, {} text tokens, f32 comparison every {} chunks, rel. bound {}, total wall {:.0} s\n",
+        args.frames,
+        args.cameras,
+        args.text,
+        args.every,
+        args.bound,
+        total.elapsed().as_secs_f64()
     );
     println!(
         "| model (norm statistics) | max stable chunks | NaN/Inf events | compared chunks over bound | rel. err median / p99 / max | bf16 ms per chunk | f32 ms per compared chunk | wall (s) |"
@@ -351,8 +492,14 @@ fn main() {
         } else {
             ""
         };
+        let kind = match (r.model, r.stats) {
+            ("pi0", NormStatistics::F32) => "f32 stats: f32 norm only",
+            ("pi0", _) => "bf16 stats: plain norm",
+            (_, NormStatistics::F32) => "f32 stats, adaptive norms",
+            _ => "bf16 stats, adaptive norms",
+        };
         println!(
-            "| {} (f32 stats) | {} of {}{} | {} | {} of {} | {:.2e} / {:.2e} / {:.2e} | {:.2} | {:.2} | {:.0} |",
+            "| {} ({kind}) | {} of {}{} | {} | {} of {} | {:.2e} / {:.2e} / {:.2e} | {:.2} | {:.2} | {:.0} |",
             r.model,
             r.stable,
             r.chunks,
@@ -366,6 +513,29 @@ fn main() {
             r.bf16_ms,
             r.f32_ms,
             r.wall.as_secs_f64()
+        );
+    }
+    println!(
+        "\nNorm call in isolation (bf16 activations, median of 9 rounds of {} calls), µs per call:\n",
+        args.bench_iters
+    );
+    println!(
+        "| model (run) | expert norm rows | expert f32 stats | expert bf16 stats | added by f32 stats | VLM norm rows | VLM f32 stats | VLM bf16 stats | added by f32 stats |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} ({}) | {} | {:.2} | {:.2} | {:+.2} | {} | {:.2} | {:.2} | {:+.2} |",
+            r.model,
+            stats_name(r.stats),
+            r.expert_rows,
+            r.expert_us[0],
+            r.expert_us[1],
+            r.expert_us[0] - r.expert_us[1],
+            r.vlm_rows,
+            r.vlm_us[0],
+            r.vlm_us[1],
+            r.vlm_us[0] - r.vlm_us[1]
         );
     }
 }

@@ -111,5 +111,6 @@ pub(crate) mod testing;
 pub use config::{ConfigOverride, LeRobotPiConfig, PiArch, PiConfig, PiVariant};
 pub use error::{MismatchReport, Misshaped, ModelError, Result};
 pub use loader::RandomWeights;
+pub use nn::decoder::NormStatistics;
 pub use pi0::{Context, FrameInputs, LayerKv, LoadOptions, LoadedPi, Noise, PiModel, SegmentKv};
 pub use smolvla::{CrossKv, LoadedSmolVla, SmolVlaModel};

@@ -41,7 +41,9 @@ use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation::gelu;
 use burn::tensor::{DType, TensorData};
-use reflex_norm::{AdaRmsNorm, AdaRmsNormConfig, RmsNorm, timestep_embedding};
+use reflex_norm::{
+    AdaRmsNorm, AdaRmsNormConfig, RmsNorm, rms_norm_activation_dtype, timestep_embedding,
+};
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Variant {
@@ -285,8 +287,9 @@ fn linear(w: &[f32], b: &[f32], d_in: usize, d_out: usize, dtype: DType, dev: &D
 
 /// One norm of the stack.
 enum Norm {
-    /// Every op in the activation dtype (the "plain" bf16 norm).
-    ActivationDtype { gain: Tensor<1>, eps: f64 },
+    /// Every op in the activation dtype (the "plain" bf16 norm):
+    /// [`reflex_norm::rms_norm_activation_dtype`], the same definition the real-expert rerun uses.
+    ActivationDtype { weight: Tensor<1>, eps: f64 },
     /// This crate's f32-statistics Gemma norm.
     F32(RmsNorm),
     /// The paper's AdaRMSNorm.
@@ -305,7 +308,7 @@ impl Norm {
         let d = a.width;
         match variant {
             Variant::Bf16Stats => Norm::ActivationDtype {
-                gain: tensor(w, [d], dt, dev) + 1.0,
+                weight: tensor(w, [d], dt, dev),
                 eps: 1e-6,
             },
             Variant::F32Norm => {
@@ -324,9 +327,8 @@ impl Norm {
 
     fn forward(&self, x: Tensor<2>, c: &Tensor<2>) -> Tensor<2> {
         match self {
-            Norm::ActivationDtype { gain, eps } => {
-                let r = (x.clone().square().mean_dim(1) + *eps).sqrt().recip();
-                x * r * gain.clone().unsqueeze::<2>()
+            Norm::ActivationDtype { weight, eps } => {
+                rms_norm_activation_dtype(x, weight.clone(), *eps, true)
             }
             Norm::F32(n) => n.forward(x),
             Norm::Ada(n) => n.forward(x, c.clone()),

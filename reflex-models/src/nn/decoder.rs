@@ -46,19 +46,72 @@ pub struct DecoderLayerConfig {
     pub attention_bias: bool,
 }
 
-/// A decoder norm: Gemma/Llama RMSNorm, or Pi0.5's adaptive norm which also returns a gate for
-/// the residual.
+/// Where a decoder norm computes its statistics (`mean(x²)`, the reciprocal square root and the
+/// modulation): the models' f32, or the activation dtype for the BF16 stability study.
+///
+/// Set on a whole model with [`crate::PiModel::set_norm_statistics`]. Only
+/// [`NormStatistics::F32`] is the reference behaviour; [`NormStatistics::ActivationDtype`]
+/// exists for studies only and loses precision (reflex-norm's
+/// [`reflex_norm::rms_norm_activation_dtype`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum NormStatistics {
+    /// f32 statistics whatever the activation dtype (reflex-norm's contract; the reference
+    /// models' order of operations): through `reflex_kernels::rms_norm` /
+    /// `reflex_kernels::fused_adaptive_norm`. The default.
+    #[default]
+    F32,
+    /// Every op of the norm in the activation dtype (bf16 in a bf16 model), no f32 cast:
+    /// `x · rsqrt(mean(x²) + eps) · (1 + w)`, and for the adaptive norm
+    /// `norm(x)·(1 + scale) + shift` (the modulation `dense(cond)` still in its weight's dtype,
+    /// the gate returned as on the f32 path). Plain burn ops (no fused kernel). Studies only.
+    ActivationDtype,
+}
+
+/// The two kinds of decoder norm.
 #[derive(Module, Debug)]
-pub enum DecoderNorm {
+pub enum DecoderNormKind {
     /// `RMSNorm(x)·(1 + w)` (Gemma) or `w·RMSNorm(x)` (Llama).
     Rms(RmsNorm),
     /// `RMSNorm(x)·(1 + scale) + shift`, gate out.
     Adaptive(AdaptiveRmsNorm),
 }
 
+/// A decoder norm: Gemma/Llama RMSNorm, or Pi0.5's adaptive norm which also returns a gate for
+/// the residual; plus where it computes its statistics ([`NormStatistics`], f32 unless a
+/// study sets it).
+#[derive(Module, Debug)]
+pub struct DecoderNorm {
+    /// The norm and its parameters.
+    pub kind: DecoderNormKind,
+    /// Where the statistics are computed (not a parameter: never loaded or saved).
+    #[module(skip)]
+    pub statistics: NormStatistics,
+}
+
+impl From<DecoderNormKind> for DecoderNorm {
+    /// The norm with f32 statistics.
+    fn from(kind: DecoderNormKind) -> Self {
+        Self {
+            kind,
+            statistics: NormStatistics::F32,
+        }
+    }
+}
+
 impl DecoderNorm {
+    /// Where this norm computes its statistics.
+    pub fn statistics(&self) -> NormStatistics {
+        self.statistics
+    }
+
+    /// Sets where this norm computes its statistics ([`NormStatistics::ActivationDtype`] is for
+    /// studies only).
+    pub fn set_statistics(&mut self, statistics: NormStatistics) {
+        self.statistics = statistics;
+    }
+
     /// Loads the norm at `vb` (`…norm.weight`, or `…norm.dense.{weight,bias}` when adaptive),
-    /// in f32 whatever the compute dtype, as the reference keeps them.
+    /// in f32 whatever the compute dtype, as the reference keeps them; f32 statistics.
     pub fn load(
         vb: &VarBuilder,
         d: usize,
@@ -66,13 +119,13 @@ impl DecoderNorm {
         unit_offset: bool,
         cond: Option<usize>,
     ) -> Self {
-        match cond {
+        let kind = match cond {
             None => {
                 let w = vb.tensor_f32("weight", [d]);
                 match RmsNorm::from_weight(w, eps, unit_offset) {
-                    Ok(n) => Self::Rms(n),
+                    Ok(n) => DecoderNormKind::Rms(n),
                     // Only an invalid epsilon fails, and configs validate it first.
-                    Err(_) => Self::Rms(
+                    Err(_) => DecoderNormKind::Rms(
                         RmsNormConfig::new(d)
                             .with_unit_offset(unit_offset)
                             .init(vb.device()),
@@ -84,16 +137,21 @@ impl DecoderNorm {
                 let w = dense.tensor_f32("weight", [3 * d, c]);
                 let b = dense.tensor_f32("bias", [3 * d]);
                 match AdaptiveRmsNorm::from_dense(w, b, eps) {
-                    Ok(n) => Self::Adaptive(n),
+                    Ok(n) => DecoderNormKind::Adaptive(n),
                     // A placeholder after a recorded load problem: loading fails anyway.
-                    Err(_) => Self::Adaptive(AdaptiveRmsNormConfig::new(d, c).init(vb.device())),
+                    Err(_) => DecoderNormKind::Adaptive(
+                        AdaptiveRmsNormConfig::new(d, c).init(vb.device()),
+                    ),
                 }
             }
-        }
+        };
+        kind.into()
     }
 
     /// Normalises `x` through reflex-kernels (FlashNorm / FusedAdaLN on CUDA, the norm crate's
-    /// ops elsewhere); an adaptive norm needs `cond` and returns its gate.
+    /// ops elsewhere); an adaptive norm needs `cond` and returns its gate. With
+    /// [`NormStatistics::ActivationDtype`] (studies only), reflex-norm's activation-dtype ops
+    /// instead.
     ///
     /// # Shapes
     /// - `x`: `[T, d]`
@@ -104,26 +162,65 @@ impl DecoderNorm {
         x: Tensor<2>,
         cond: Option<&Tensor<2>>,
     ) -> crate::Result<(Tensor<2>, Option<Tensor<2>>)> {
-        match (self, cond) {
-            (Self::Rms(n), _) => Ok((
+        let f32_stats = self.statistics == NormStatistics::F32;
+        match (&self.kind, cond) {
+            (DecoderNormKind::Rms(n), _) if f32_stats => Ok((
                 reflex_kernels::rms_norm(x, n.weight.val(), n.epsilon, n.unit_offset)?,
                 None,
             )),
-            (Self::Adaptive(n), Some(c)) => {
+            (DecoderNormKind::Rms(n), _) => {
+                check_width("norm input", &x, n.d_model())?;
+                Ok((
+                    reflex_norm::rms_norm_activation_dtype(
+                        x,
+                        n.weight.val(),
+                        n.epsilon,
+                        n.unit_offset,
+                    ),
+                    None,
+                ))
+            }
+            (DecoderNormKind::Adaptive(n), Some(c)) => {
                 let bias = n.dense.bias.as_ref().map(|b| b.val());
-                let (y, g) = reflex_kernels::fused_adaptive_norm(
-                    x,
-                    c.clone(),
-                    n.dense.weight.val(),
-                    bias,
-                    n.epsilon,
-                )?;
+                let (y, g) = if f32_stats {
+                    reflex_kernels::fused_adaptive_norm(
+                        x,
+                        c.clone(),
+                        n.dense.weight.val(),
+                        bias,
+                        n.epsilon,
+                    )?
+                } else {
+                    check_width("norm input", &x, n.d_model())?;
+                    check_width("norm condition", c, n.cond_dim())?;
+                    reflex_norm::fused_adaptive_norm_activation_dtype(
+                        x,
+                        c.clone(),
+                        n.dense.weight.val(),
+                        bias,
+                        n.epsilon,
+                    )
+                };
                 Ok((y, Some(g)))
             }
-            (Self::Adaptive(_), None) => Err(crate::ModelError::Config(
+            (DecoderNormKind::Adaptive(_), None) => Err(crate::ModelError::Config(
                 "an adaptive norm needs a condition".into(),
             )),
         }
+    }
+}
+
+/// The shape check of the activation-dtype path (the f32 path's kernels check their own).
+fn check_width(what: &str, x: &Tensor<2>, d: usize) -> crate::Result<()> {
+    let dims = x.dims();
+    if dims[1] == d {
+        Ok(())
+    } else {
+        Err(crate::ModelError::Shape {
+            what: what.into(),
+            expected: format!("[_, {d}]"),
+            got: format!("{dims:?}"),
+        })
     }
 }
 
@@ -301,6 +398,12 @@ pub struct Projected {
 }
 
 impl DecoderLayer {
+    /// Sets the statistics of both norms of the layer.
+    pub fn set_norm_statistics(&mut self, statistics: NormStatistics) {
+        self.input_layernorm.set_statistics(statistics);
+        self.post_attention_layernorm.set_statistics(statistics);
+    }
+
     /// Loads one layer under `vb` (`…layers.{i}`).
     pub fn load(vb: &VarBuilder, c: &DecoderLayerConfig) -> Self {
         Self::load_with_kv_input(vb, c, c.d_model)
@@ -380,6 +483,23 @@ pub struct Decoder {
 }
 
 impl Decoder {
+    /// Sets the statistics of every norm of the stack: both norms of every layer and the final
+    /// norm ([`NormStatistics::ActivationDtype`] is for studies only).
+    pub fn set_norm_statistics(&mut self, statistics: NormStatistics) {
+        for layer in &mut self.layers {
+            layer.set_norm_statistics(statistics);
+        }
+        self.norm.set_statistics(statistics);
+    }
+
+    /// The norms of the stack, layer by layer (input, post-attention), then the final norm.
+    pub fn norms(&self) -> impl Iterator<Item = &DecoderNorm> {
+        self.layers
+            .iter()
+            .flat_map(|l| [&l.input_layernorm, &l.post_attention_layernorm])
+            .chain(std::iter::once(&self.norm))
+    }
+
     /// Loads `depth` layers and the final norm under `vb` (the HF `…model` node), and the
     /// embedding table when `embed` is `Some(table)` (loaded by the caller, which knows about
     /// tied weights).
@@ -403,6 +523,188 @@ impl Decoder {
             embed_tokens: embed,
             layers,
             norm,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{DType, TensorData};
+
+    use super::*;
+    use crate::Noise;
+    use crate::pi0::{LoadOptions, PiModel};
+    use crate::testing::{fixture_config, fixture_dir, fixture_inputs, rel_err, seeded, values};
+
+    fn tensor<const R: usize>(v: Vec<f32>, shape: [usize; R], dtype: DType) -> Tensor<R> {
+        let t: Tensor<R> =
+            Tensor::from_data(TensorData::new(v, shape), (&Device::flex(), DType::F32));
+        t.cast(dtype)
+    }
+
+    fn bits(t: Tensor<2>) -> Vec<u32> {
+        values(t).iter().map(|v| v.to_bits()).collect()
+    }
+
+    /// A Gemma RMSNorm and a Pi0.5 adaptive norm of width `d` (condition width `c`), f32 params.
+    fn norms(d: usize, c: usize) -> [DecoderNorm; 2] {
+        let w = tensor(
+            seeded(1, d).iter().map(|v| v * 0.2).collect(),
+            [d],
+            DType::F32,
+        );
+        let rms = RmsNorm::from_weight(w, 1e-6, true).unwrap();
+        let w_pt = tensor(
+            seeded(2, 3 * d * c).iter().map(|v| v * 0.1).collect(),
+            [3 * d, c],
+            DType::F32,
+        );
+        let b = tensor(
+            seeded(3, 3 * d).iter().map(|v| v * 0.1).collect(),
+            [3 * d],
+            DType::F32,
+        );
+        let ada = AdaptiveRmsNorm::from_dense(w_pt, b, 1e-6).unwrap();
+        [
+            DecoderNormKind::Rms(rms).into(),
+            DecoderNormKind::Adaptive(ada).into(),
+        ]
+    }
+
+    fn run(n: &DecoderNorm, x: &Tensor<2>, c: &Tensor<2>) -> (Tensor<2>, Option<Tensor<2>>) {
+        n.forward(x.clone(), Some(c)).unwrap()
+    }
+
+    #[test]
+    fn activation_dtype_statistics_equal_f32_in_f32() {
+        let (t, d, c) = (7, 48, 16);
+        let x = tensor(
+            seeded(4, t * d).iter().map(|v| v * 3.0).collect(),
+            [t, d],
+            DType::F32,
+        );
+        let cond = tensor(seeded(5, c), [1, c], DType::F32);
+        for mut n in norms(d, c) {
+            assert_eq!(n.statistics(), NormStatistics::F32, "the default");
+            let (y32, g32) = run(&n, &x, &cond);
+            n.set_statistics(NormStatistics::ActivationDtype);
+            let (y, g) = run(&n, &x, &cond);
+            let e = rel_err(&values(y), &values(y32));
+            assert!(e < 1e-6, "{:?}: rel {e}", n.kind);
+            assert_eq!(g.map(values), g32.map(values), "the gate is the f32 path's");
+        }
+    }
+
+    /// bf16 activations around ±300 (x² ≈ 9e4): the f32-statistics mode stays within one bf16
+    /// rounding of the f64 reference; the activation-dtype mode rounds every op and differs.
+    #[test]
+    fn bf16_activation_dtype_statistics_differ_at_large_magnitude() {
+        let (t, d, c) = (8, 256, 16);
+        let x: Vec<f32> = seeded(6, t * d)
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v * 40.0 + if i % 2 == 0 { 300.0 } else { -300.0 })
+            .collect();
+        let x = tensor(x, [t, d], DType::BF16);
+        let cond = tensor(seeded(7, c), [1, c], DType::BF16);
+        let xs: Vec<f64> = values(x.clone()).iter().map(|&v| f64::from(v)).collect();
+        let [mut rms, mut ada] = norms(d, c);
+        // f64 references on the values the bf16 tensors hold (params are f32).
+        let DecoderNormKind::Rms(r) = &rms.kind else {
+            unreachable!()
+        };
+        let w = values(r.weight.val());
+        let DecoderNormKind::Adaptive(a) = &ada.kind else {
+            unreachable!()
+        };
+        let m = values(a.dense.forward(cond.clone().cast(DType::F32)));
+        let normed: Vec<f64> = xs
+            .chunks(d)
+            .flat_map(|row| {
+                let ms = row.iter().map(|v| v * v).sum::<f64>() / d as f64;
+                let r = 1.0 / (ms + 1e-6).sqrt();
+                row.iter().map(move |v| v * r).collect::<Vec<_>>()
+            })
+            .collect();
+        let want_rms: Vec<f32> = normed
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (v * (1.0 + f64::from(w[i % d]))) as f32)
+            .collect();
+        let want_ada: Vec<f32> = normed
+            .iter()
+            .enumerate()
+            .map(|(i, v)| {
+                let j = i % d;
+                (v * (1.0 + f64::from(m[j])) + f64::from(m[d + j])) as f32
+            })
+            .collect();
+        for (n, want) in [(&mut rms, want_rms), (&mut ada, want_ada)] {
+            let (y32, _) = run(n, &x, &cond);
+            n.set_statistics(NormStatistics::ActivationDtype);
+            let (y16, _) = run(n, &x, &cond);
+            let (y32, y16) = (values(y32), values(y16));
+            let (e32, e16) = (rel_err(&y32, &want), rel_err(&y16, &want));
+            assert!(
+                e32 <= 2f64.powi(-8),
+                "{:?}: f32 statistics vs f64 {e32}",
+                n.kind
+            );
+            let differing = y16.iter().zip(&y32).filter(|(a, b)| a != b).count();
+            assert!(
+                differing > t * d / 10,
+                "{:?}: only {differing} of {} values differ",
+                n.kind,
+                t * d
+            );
+            assert!(
+                e16 > e32,
+                "{:?}: bf16 statistics {e16} vs f32 {e32}",
+                n.kind
+            );
+        }
+    }
+
+    fn load(model: &str, dtype: DType) -> PiModel {
+        PiModel::load(
+            &fixture_config(model),
+            &fixture_dir(model).join("checkpoint/model.safetensors"),
+            &Device::flex(),
+            &LoadOptions { dtype: Some(dtype) },
+        )
+        .unwrap()
+        .model
+    }
+
+    /// `set_norm_statistics` reaches the model's norms (bf16 actions change), and setting `F32`
+    /// back gives bitwise the loaded model's actions, for PI0 (RMSNorm) and PI0.5 (adaptive).
+    #[test]
+    fn set_norm_statistics_round_trips_bitwise_on_the_fixtures() {
+        let device = Device::flex();
+        for model in ["pi0", "pi05"] {
+            let (frame, state, _) = fixture_inputs(model, &device);
+            let act = |m: &PiModel| {
+                m.sample_actions(&frame, state.as_ref(), Noise::Seeded(3))
+                    .unwrap()
+            };
+            for dtype in [DType::BF16, DType::F32] {
+                let mut m = load(model, dtype);
+                assert_eq!(m.norm_statistics(), Some(NormStatistics::F32));
+                let default = act(&m);
+                m.set_norm_statistics(NormStatistics::ActivationDtype);
+                assert_eq!(m.norm_statistics(), Some(NormStatistics::ActivationDtype));
+                let study = values(act(&m));
+                assert!(study.iter().all(|v| v.is_finite()), "{model} {dtype:?}");
+                let e = rel_err(&study, &values(default.clone()));
+                if dtype == DType::BF16 {
+                    assert!(e > 0.0, "{model}: bf16 statistics changed nothing");
+                    assert!(e < 0.1, "{model}: bf16 statistics rel {e}");
+                } else {
+                    assert!(e < 1e-4, "{model}: f32 activation-dtype statistics rel {e}");
+                }
+                m.set_norm_statistics(NormStatistics::F32);
+                assert_eq!(bits(act(&m)), bits(default), "{model} {dtype:?}");
+            }
         }
     }
 }

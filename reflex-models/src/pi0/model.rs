@@ -14,7 +14,7 @@ use crate::config::{ConfigOverride, LeRobotPiConfig, PiConfig, PiVariant};
 use crate::error::Result;
 use crate::loader::convert::{burn_dtype, check_dtype, is_float_target};
 use crate::loader::{LoadSession, RandomWeights, TensorSource};
-use crate::nn::decoder::Decoder;
+use crate::nn::decoder::{Decoder, NormStatistics};
 use crate::nn::siglip::SiglipVisionTransformer;
 
 /// PaliGemma (`…paligemma.model`): the vision tower, the projector and the language model.
@@ -270,6 +270,31 @@ impl PiModel {
     /// Number of VLM (= expert) layers.
     pub fn num_layers(&self) -> usize {
         self.config.arch.vlm_gemma.depth
+    }
+
+    /// Sets where every decoder norm of the VLM (Gemma) and of the action expert computes its
+    /// statistics: both norms of every layer and each stack's final norm. The default, and the
+    /// reference, is [`NormStatistics::F32`]; [`NormStatistics::ActivationDtype`] (every op of
+    /// the norm in the compute dtype) is for the BF16 stability study only and loses precision.
+    /// Setting `F32` back restores bitwise the loaded model's outputs.
+    pub fn set_norm_statistics(&mut self, statistics: NormStatistics) {
+        let pg = &mut self.paligemma_with_expert;
+        pg.paligemma.language_model.set_norm_statistics(statistics);
+        pg.gemma_expert.set_norm_statistics(statistics);
+    }
+
+    /// Where the decoder norms compute their statistics: `Some` when every norm of the VLM and
+    /// the expert agrees, `None` when they are mixed.
+    pub fn norm_statistics(&self) -> Option<NormStatistics> {
+        let pg = &self.paligemma_with_expert;
+        let mut all = pg
+            .paligemma
+            .language_model
+            .norms()
+            .chain(pg.gemma_expert.norms())
+            .map(|n| n.statistics());
+        let first = all.next().unwrap_or_default();
+        all.all(|s| s == first).then_some(first)
     }
 
     /// `(kv_heads, head_dim)` of every cached K/V.
