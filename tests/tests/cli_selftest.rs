@@ -29,6 +29,9 @@ fn ndarray_passes_against_the_flex_oracle_and_a_zero_tolerance_fails() {
         assert_eq!(row["pass"], true);
         // On a CPU backend Reflex equals Standard bitwise.
         assert_eq!(row["stream_rel"], 0.0, "{row}");
+        // ndarray cannot record the loop (it never reports a buffer unique): no replays.
+        assert_eq!(row["capture_rel"], 0.0, "{row}");
+        assert_eq!(row["capture_replays"], 0, "{row}");
     }
     let mut strict: Vec<&str> = args.to_vec();
     strict.extend(["--tol-f32", "0"]);

@@ -135,8 +135,15 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
             let (chunk_rel, stream_rel) = (chunk_max_abs / scale, stream_max_abs / scale);
             let capture_rel = capture.max_abs / scale;
             // On a GPU the loop must really be a graph, replayed for the later chunks.
+            // burn-ndarray never reports a buffer unique, so every merge counts as a moved
+            // buffer there and the loop is never recorded (StreamConfig::capture_loop).
+            let want_replays = if args.device == DeviceArg::Ndarray {
+                0
+            } else {
+                CAPTURE_REPLAYS
+            };
             let capture_ok = capture_rel <= tolerance
-                && capture.replays == CAPTURE_REPLAYS
+                && capture.replays == want_replays
                 && (args.device != DeviceArg::Cuda || capture.graph == Some(true));
             rows.push(SelftestRow {
                 arch: arch.clone(),

@@ -58,7 +58,9 @@ pub struct StreamConfig {
     /// every later chunk of the same merged layout: on CUDA one graph launch replaces the loop's
     /// thousands of kernel launches. The first chunk of a layout runs as usual, the second
     /// records; a new layout, strategy, state length, thread or moved cache buffer records
-    /// again. Off by default; on the CPU backends a replay re-runs the same ops (same bits).
+    /// again. Off by default; on flex a replay re-runs the same ops (same bits); burn-ndarray
+    /// never reports a buffer unique, so there every merge counts as a moved buffer and the loop
+    /// always runs unrecorded.
     pub capture_loop: bool,
 }
 
