@@ -21,14 +21,16 @@
 # Environment (all optional):
 #   BUDGET_S=570      wall-clock budget of this invocation; a step gets min(its timeout, what is left
 #                     minus RESERVE_S=20) and is skipped when that is under MIN_STEP_S=30
-#   REFLEX_RUNS="pi0 pi05 smolvla pi0_n1 pi0_f32"   in this order; the table needs the first three
+#   REFLEX_RUNS="pi0 pi05 smolvla pi0_n1 pi0_f32"   in this order; the table needs the first three;
+#                     also pi0_unfused (reflex-kernels off) and pi0_nocapture (loop not a CUDA graph)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
 #   RX_CHUNKS=20 RX_WARMUP=3 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
 #   LEROBOT_COMPILE_S=240   the compile stage's limit; it runs only if this many seconds (+30) are
 #                           left of the budget; 0 turns it off
 #   T_SELFTEST_FULL=180   reflex selftest of full-size PI0 (the selftest stage)
-#   T_SELFTEST=120 T_KBENCH=150 T_KTORCH=90 KBENCH_ARGS=""   the kernels stage
+#   T_SELFTEST=120   reflex selftest of the tiny models (the selftest stage)
+#   T_KSELFTEST=$T_SELFTEST T_KBENCH=150 T_KTORCH=90 KBENCH_ARGS=""   the kernels stage (0: skip a step)
 #   BIN=/tmp/reflex-bin  STASH=.gpu-out (empty: no copy)  GPU_INDEX=0  MEM_POLL_MS=200
 set -u
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -59,6 +61,7 @@ LEROBOT_SPLIT=${LEROBOT_SPLIT:-10}
 T_LEROBOT=${T_LEROBOT:-180}
 LEROBOT_COMPILE_S=${LEROBOT_COMPILE_S:-240}
 T_SELFTEST=${T_SELFTEST:-120}
+T_KSELFTEST=${T_KSELFTEST:-$T_SELFTEST}
 T_SELFTEST_FULL=${T_SELFTEST_FULL:-180}
 T_KBENCH=${T_KBENCH:-150}
 T_KTORCH=${T_KTORCH:-90}
@@ -167,7 +170,7 @@ unpack() {
 stage_kernels() {
     local t
     if [ ! -x "$BIN/kernel-selftest" ]; then skip kernel_selftest "no $BIN/kernel-selftest"; else
-        t=$(allot "$T_SELFTEST")
+        t=$(allot "$T_KSELFTEST")
         if [ "$t" = 0 ]; then skip kernel_selftest budget; else
             step kernel_selftest "$t" "$BIN/kernel-selftest" --quick --json "$OUT/kernel_selftest.json"
         fi

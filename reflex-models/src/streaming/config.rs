@@ -53,8 +53,8 @@ pub struct StreamConfig {
     /// `Observed::time` hold device time, not only the time to launch the work: GPU backends
     /// run asynchronously. Off by default (the CPU backends finish each op before returning).
     pub timed_stages: bool,
-    /// Record the chunk's work after the merge (the per-chunk head, `begin_chunk`, the masks,
-    /// every Euler step) once as a device graph ([`burn::tensor::capture`]) and replay it for
+    /// Record the chunk's work after the merge and the head rows of `D` (`begin_chunk`, the
+    /// masks, every Euler step) once as a device graph ([`burn::tensor::capture`]) and replay it for
     /// every later chunk of the same merged layout: on CUDA one graph launch replaces the loop's
     /// thousands of kernel launches. The first chunk of a layout runs as usual, the second
     /// records; a new layout, strategy, state length, thread or moved cache buffer records

@@ -526,8 +526,9 @@ impl<M: StreamingModel> StreamingPolicy<M> {
     }
 
     /// The per-chunk work and the Euler loop over the merged buffer, as recorded graph replays
-    /// when [`StreamConfig::capture_loop`] is on and the key was seen before, else directly.
-    /// Returns the actions and the prepare / loop times (a replay's time is all loop).
+    /// when [`StreamConfig::capture_loop`] is on and the key was seen before, else directly. The
+    /// head rows of `D` are always written directly, first. Returns the actions and the prepare /
+    /// loop times (a replay's prepare is the head rows only: the rest is in the replay).
     fn denoise(
         &self,
         state: Option<&Tensor<1>>,
@@ -536,6 +537,10 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         merged: &MergedContext,
     ) -> Result<(Tensor<2>, Duration, Duration), StreamError> {
         let model = self.model.as_ref();
+        let t_head = Instant::now();
+        write_head(model, &self.state, merged, state)?;
+        self.settle()?;
+        let head_time = t_head.elapsed();
         let plain = |x| {
             chunk_loop(
                 model,
@@ -548,6 +553,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
                 state,
                 &|| self.settle(),
             )
+            .map(|(x, prepare, loop_time)| (x, prepare + head_time, loop_time))
         };
         if !self.config.capture_loop {
             return plain(x);
@@ -567,7 +573,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         {
             lock(&self.state).stats.loop_replays += 1;
             self.settle()?;
-            return Ok((actions, Duration::ZERO, t.elapsed()));
+            return Ok((actions, head_time, t.elapsed()));
         }
         slot.recorded = None;
         if slot.seen.as_ref() != Some(&key) {
@@ -616,7 +622,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
                 }
                 slot.recorded = Some(rec);
                 self.settle()?;
-                Ok((actions, Duration::ZERO, t.elapsed()))
+                Ok((actions, head_time, t.elapsed()))
             }
             // The recording's run failed: the plain path reports why.
             None => {
@@ -635,11 +641,35 @@ impl<M: StreamingModel> StreamingPolicy<M> {
     }
 }
 
-/// The per-chunk work over the merged buffer (the model's head rows of `D`, `begin_chunk`, the
-/// expert mask) and the Euler loop from `x` (t = 1) to t = 0, every step writing `D` and
-/// attending the merged active rows; `settle` after each timed stage. Returns the actions and
-/// the prepare / loop times. Reads and writes the cache only through `shared`, so a captured
-/// loop runs exactly this.
+/// Writes the model's head rows of `D` for this chunk (SmolVLA: the state token over `[P; W]`),
+/// computed over the merged context. Outside any recording: it checks the state's values, a
+/// device read-back (which would abort a recording).
+fn write_head<M: StreamingModel>(
+    model: &M,
+    shared: &Mutex<State>,
+    merged: &MergedContext,
+    state: Option<&Tensor<1>>,
+) -> Result<(), StreamError> {
+    if model.head_rows() == 0 {
+        return Ok(());
+    }
+    let context = merged_rows(&lock(shared).cache, merged, 0)?;
+    let head_kv = model.chunk_head(state, &context, merged.first_dynamic_position())?;
+    drop(context);
+    if let Some(rows) = head_kv {
+        let mut st = lock(shared);
+        for (l, kv) in rows.into_iter().enumerate() {
+            st.cache.write_dynamic_rows(l, 0, kv.k, kv.v)?;
+        }
+    }
+    Ok(())
+}
+
+/// The per-chunk work over the merged buffer after the head rows (`begin_chunk`, the expert
+/// mask) and the Euler loop from `x` (t = 1) to t = 0, every step writing `D` and attending the
+/// merged active rows; `settle` after each timed stage. Returns the actions and the prepare /
+/// loop times. Reads and writes the cache only through `shared`, so a captured loop runs
+/// exactly this.
 #[allow(clippy::too_many_arguments)]
 fn chunk_loop<M: StreamingModel>(
     model: &M,
@@ -654,18 +684,7 @@ fn chunk_loop<M: StreamingModel>(
 ) -> Result<(Tensor<2>, Duration, Duration), StreamError> {
     let t = Instant::now();
     let head = model.head_rows();
-    let context = merged_rows(&lock(shared).cache, merged, 0)?;
-    let head_kv = model.chunk_head(state, &context, merged.first_dynamic_position())?;
-    drop(context);
-    let context = {
-        let mut st = lock(shared);
-        if let Some(rows) = head_kv {
-            for (l, kv) in rows.into_iter().enumerate() {
-                st.cache.write_dynamic_rows(l, 0, kv.k, kv.v)?;
-            }
-        }
-        merged_rows(&st.cache, merged, head)?
-    };
+    let context = merged_rows(&lock(shared).cache, merged, head)?;
     let chunk = model.begin_chunk(state, &context)?;
     drop(context);
     let mask = mask_tensor(&expert_mask(layout, merged, model, head)?, model.device());
