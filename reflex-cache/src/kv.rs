@@ -112,6 +112,75 @@ pub trait WindowGather {
     ) -> Result<(Tensor<3>, Tensor<3>), GatherError>;
 }
 
+/// This crate's own window gather (what [`KvCache::merge`] uses): the plan's rows as maximal runs
+/// of consecutive ring rows (at most two: before and after the wrap), each rotated and written
+/// with one op per layer.
+struct RunsGather;
+
+/// [`RunsGather`]'s plan: `(ring rows, index of the run's first row in the plan)` per run.
+struct RunsPlan {
+    runs: Vec<(Range<usize>, usize)>,
+    dst_start: usize,
+    cos: Tensor<2>,
+    sin: Tensor<2>,
+}
+
+impl WindowGather for RunsGather {
+    type Plan = RunsPlan;
+
+    fn plan(
+        &self,
+        src_rows: Vec<usize>,
+        dst_start: usize,
+        cos: Tensor<2>,
+        sin: Tensor<2>,
+    ) -> Result<RunsPlan, GatherError> {
+        let mut runs: Vec<(Range<usize>, usize)> = Vec::new();
+        for (i, &r) in src_rows.iter().enumerate() {
+            match runs.last_mut() {
+                Some((run, _)) if run.end == r => run.end += 1,
+                _ => runs.push((r..r + 1, i)),
+            }
+        }
+        Ok(RunsPlan {
+            runs,
+            dst_start,
+            cos,
+            sin,
+        })
+    }
+
+    fn gather(
+        &self,
+        plan: &RunsPlan,
+        mut merged_k: Tensor<3>,
+        mut merged_v: Tensor<3>,
+        ring_k: &Tensor<3>,
+        ring_v: &Tensor<3>,
+    ) -> Result<(Tensor<3>, Tensor<3>), GatherError> {
+        let [_, kvh, hd] = merged_k.dims();
+        let (half, dtype) = (hd / 2, merged_k.dtype());
+        for (src, offset) in &plan.runs {
+            let len = src.len();
+            let dst = plan.dst_start + offset..plan.dst_start + offset + len;
+            let cos = plan.cos.clone().narrow(0, *offset, len);
+            let sin = plan.sin.clone().narrow(0, *offset, len);
+            // Rotated halves go straight into the merged rows (no intermediate output); same
+            // arithmetic as `apply_rotate_half`, so the same bits as the model's rotation.
+            let k = ring_k.clone().slice([src.clone()]);
+            let (first, second) = rotate_half_parts(k, &cos, &sin);
+            let (first, second) = (first.cast(dtype), second.cast(dtype));
+            merged_k.inplace(|m| {
+                m.slice_assign([dst.clone(), 0..kvh, 0..half], first)
+                    .slice_assign([dst.clone(), 0..kvh, half..hd], second)
+            });
+            let v = ring_v.clone().slice([src.clone()]);
+            write_rows(&mut merged_v, dst, v);
+        }
+        Ok((merged_k, merged_v))
+    }
+}
+
 /// The partitioned ring KV cache of one robot stream (batch 1).
 ///
 /// Lifecycle per chunk: [`push_frame`](Self::push_frame) when a frame arrives (perception),
@@ -446,53 +515,7 @@ impl KvCache {
     /// # Errors
     /// [`CacheError::PrefixNotSet`] if `L > 0` and no prefix was set.
     pub fn merge(&mut self) -> Result<MergedContext, CacheError> {
-        let prefix_valid = self.prefix_or_err()?.to_vec();
-        let window: Vec<Vec<bool>> = self.window_valid().iter().map(|f| f.to_vec()).collect();
-        let ctx = MergedContext::new(self.layout, &prefix_valid, window);
-        let (l, f) = (self.layout.prefix_len(), self.layout.frame_len());
-        let (kvh, hd, dtype) = (self.layout.kv_heads(), self.layout.head_dim(), self.dtype);
-        let half = hd / 2;
-        // Per run: ring rows, merged rows, cos/sin of the run's merged positions (shared by all
-        // layers).
-        let runs: Vec<_> = self
-            .ring
-            .logical_runs()
-            .map(|(slots, first)| {
-                let count = slots.len();
-                let positions: Vec<usize> = ctx.positions().frames[first..first + count]
-                    .iter()
-                    .flatten()
-                    .copied()
-                    .collect();
-                let (cos, sin) = self.rope.cos_sin(&positions, &self.device);
-                let src = slots.start * f..slots.end * f;
-                let dst = l + first * f..l + (first + count) * f;
-                (src, dst, cos, sin)
-            })
-            .collect();
-        for buf in &mut self.layers {
-            if l > 0 {
-                self.merged_relocations +=
-                    write_rows(&mut buf.merged_k, 0..l, buf.prefix_k.clone())
-                        + write_rows(&mut buf.merged_v, 0..l, buf.prefix_v.clone());
-            }
-            for (src, dst, cos, sin) in &runs {
-                // Rotated halves go straight into the merged rows (no intermediate output); same
-                // arithmetic as `apply_rotate_half`, so the same bits as the model's rotation.
-                let k = buf.ring_k.clone().slice([src.clone()]);
-                let (first, second) = rotate_half_parts(k, cos, sin);
-                let (first, second) = (first.cast(dtype), second.cast(dtype));
-                self.merged_relocations += u64::from(!buf.merged_k.can_mut());
-                buf.merged_k.inplace(|m| {
-                    m.slice_assign([dst.clone(), 0..kvh, 0..half], first)
-                        .slice_assign([dst.clone(), 0..kvh, half..hd], second)
-                });
-                let v = buf.ring_v.clone().slice([src.clone()]);
-                self.merged_relocations += write_rows(&mut buf.merged_v, dst.clone(), v);
-            }
-        }
-        self.merged = Some(ctx.clone());
-        Ok(ctx)
+        self.merge_with(&RunsGather)
     }
 
     /// [`merge`](Self::merge) with the window written by `gather` (one call per layer, one plan

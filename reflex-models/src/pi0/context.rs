@@ -136,6 +136,24 @@ impl Context {
     }
 }
 
+/// A segment's inputs agree: `embs` is `[T, width]`, `valid` and `positions` have `T` entries.
+pub(crate) fn check_segment(
+    embs: &Tensor<2>,
+    valid: &[bool],
+    positions: &[usize],
+    width: usize,
+) -> Result<()> {
+    let [t, w] = embs.dims();
+    if w != width || valid.len() != t || positions.len() != t {
+        return Err(super::forward::shape_err(
+            "segment (embs, valid, positions)",
+            format!("[{t}, {width}], {t}, {t}"),
+            format!("{:?}, {}, {}", [t, w], valid.len(), positions.len()),
+        ));
+    }
+    Ok(())
+}
+
 /// Runs a checked segment through the VLM decoder `layers` over an optional `context` (rows
 /// before it, keys rotated), keeping each layer's K (before rotation) and V: the encode shared
 /// by PI0 / PI0.5 and SmolVLA. The last layer's output is not needed, so its attention and MLP

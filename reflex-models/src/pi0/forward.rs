@@ -4,7 +4,7 @@ use burn::prelude::*;
 use burn::tensor::{DType, Int, TensorData};
 use reflex_kernels::{dynamic_attention, rope};
 
-use super::context::{Context, LayerKv, SegmentKv, encode_layers};
+use super::context::{Context, LayerKv, SegmentKv, check_segment, encode_layers};
 use super::head::Suffix;
 use super::masks::{suffix_mask, suffix_rule};
 use super::model::PiModel;
@@ -194,15 +194,7 @@ impl PiModel {
         positions: &[usize],
         context: Option<&Context>,
     ) -> Result<SegmentKv> {
-        let [t, w] = embs.dims();
-        let width = self.config.arch.vlm_gemma.width;
-        if w != width || valid.len() != t || positions.len() != t {
-            return Err(shape_err(
-                "segment (embs, valid, positions)",
-                format!("[{t}, {width}], {t}, {t}"),
-                format!("{:?}, {}, {}", [t, w], valid.len(), positions.len()),
-            ));
-        }
+        check_segment(&embs, valid, positions, self.config.arch.vlm_gemma.width)?;
         if let Some(c) = context {
             self.check_context(c)?;
         }

@@ -7,7 +7,7 @@ use reflex_kernels::rope;
 
 use super::model::SmolVlaModel;
 use crate::error::{ModelError, Result};
-use crate::pi0::context::encode_layers;
+use crate::pi0::context::{check_segment, encode_layers};
 use crate::pi0::forward::{check_finite, shape_err};
 use crate::pi0::{Context, Embedded, FrameInputs, LayerKv, PiHead, SegmentKv};
 
@@ -217,15 +217,7 @@ impl SmolVlaModel {
         positions: &[usize],
         context: Option<&Context>,
     ) -> Result<SegmentKv> {
-        let [t, w] = embs.dims();
-        let width = self.arch.text.width;
-        if w != width || valid.len() != t || positions.len() != t {
-            return Err(shape_err(
-                "segment (embs, valid, positions)",
-                format!("[{t}, {width}], {t}, {t}"),
-                format!("{:?}, {}, {}", [t, w], valid.len(), positions.len()),
-            ));
-        }
+        check_segment(&embs, valid, positions, self.arch.text.width)?;
         if let Some(c) = context {
             self.check_context(c)?;
         }
