@@ -30,10 +30,10 @@ def main():
     if gemm:
         lines += [
             "",
-            "GEMM, the projections' exact shapes: burn's matmul (the path every model projection takes) vs torch.matmul (cuBLAS), same card.",
+            "GEMM, the projections' exact shapes: burn's autotuned matmul (the path every model projection takes), cubek's default strategy (burn without autotune) and torch.matmul (cuBLAS), same card.",
             "",
-            "| shape (M×K·K×N) | dtype | burn µs | burn TFLOP/s | cuBLAS µs | cuBLAS TFLOP/s | burn ÷ cuBLAS time |",
-            "|---|---|---|---|---|---|---|",
+            "| shape (M×K·K×N) | dtype | burn autotuned µs | TFLOP/s | default strategy µs | default ÷ autotuned | cuBLAS µs | cuBLAS TFLOP/s | autotuned ÷ cuBLAS time |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in gemm:
             dims = r["shape"].split()[-1].replace("·", "×").split("×")
@@ -41,9 +41,9 @@ def main():
             flop = 2.0 * m * k * n
             tr = t.get(("gemm", r["shape"], r["dtype"]), {})
             cu = tr.get("torch_eager_us")
-            b = r["fused_us"]
+            b, d = r["fused_us"], r["burn_ops_us"]
             cu_cells = f"{cu:.1f} | {flop / cu / 1e6:.1f} | {b / cu:.2f}×" if cu else "– | – | –"
-            lines.append(f"| {r['shape']} | {r['dtype']} | {b:.1f} | {flop / b / 1e6:.1f} | {cu_cells} |")
+            lines.append(f"| {r['shape']} | {r['dtype']} | {b:.1f} | {flop / b / 1e6:.1f} | {d:.1f} | {d / b:.2f}× | {cu_cells} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if len(sys.argv) > 3:

@@ -141,6 +141,11 @@ pub(crate) fn merge_gather(
     (Tensor::from_dispatch(k), Tensor::from_dispatch(v))
 }
 
+pub(crate) fn matmul(x: Tensor<2>, w: Tensor<2>, tuned: bool) -> Tensor<2> {
+    let y = <Dispatch as FusedOps>::matmul(x.into_dispatch(), w.into_dispatch(), tuned);
+    Tensor::from_dispatch(y)
+}
+
 /// Whether the attention kernel handles `q`'s head dim on its device.
 pub(crate) fn attention_supported(q: &Tensor<4>) -> bool {
     crate::kernels::attention::supported(q.dims()[3], plane_of(&q.device()))

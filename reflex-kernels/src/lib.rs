@@ -70,6 +70,7 @@
 
 mod attention;
 mod error;
+mod gemm;
 mod glu;
 mod merge;
 mod norm;
@@ -93,6 +94,7 @@ pub mod ops;
 
 pub use attention::dynamic_attention;
 pub use error::KernelError;
+pub use gemm::{GemmStrategy, matmul};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
 pub use merge::{GatherPlan, GatherRun, merge_gather};
 pub use norm::{adaptive_norm, fused_adaptive_norm, rms_norm};

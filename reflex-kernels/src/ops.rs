@@ -82,6 +82,10 @@ pub trait FusedOps: Backend {
         dst_start: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>);
 
+    /// GEMM `x·w`: `x` `[M, K]`, `w` `[K, N]` → `[M, N]`, burn-cubecl's matmul, autotuned
+    /// (`tuned`) or with cubek's default strategy.
+    fn matmul(x: FloatTensor<Self>, w: FloatTensor<Self>, tuned: bool) -> FloatTensor<Self>;
+
     /// Attention over every key: `q` `[B, Tq, H, hd]`, `k`/`v` `[B, Tk, KV, hd]`, scale
     /// `hd^-0.5` → `[B, Tq, H, hd]`.
     fn attention(

@@ -9,6 +9,7 @@ use burn::backend::tensor::{BoolTensor, FloatTensor, IntTensor};
 use burn::tensor::DType;
 use burn_cubecl::CubeBackend;
 use burn_cubecl::kernel::into_contiguous;
+use burn_cubecl::kernel::matmul::{self, MatmulStrategy};
 use burn_cubecl::ops::numeric::empty_device_contiguous_dtype;
 use burn_cubecl::tensor::CubeTensor;
 use cubecl::ir::ElemType;
@@ -183,6 +184,18 @@ impl FusedOps for CubeBackend {
         rows_per_batch: usize,
     ) -> FloatTensor<Self> {
         residual(x, y, Some(gate), rows_per_batch)
+    }
+
+    fn matmul(x: FloatTensor<Self>, w: FloatTensor<Self>, tuned: bool) -> FloatTensor<Self> {
+        let strategy = if tuned {
+            MatmulStrategy::Autotune
+        } else {
+            MatmulStrategy::Cube
+        };
+        let dtype = x.dtype;
+        // Both strategies launch for any float layout (cubek makes the operands contiguous
+        // when it must); an error here is a cubek bug, not an input the caller can fix.
+        matmul::matmul(x, w, None, strategy, dtype).expect("cubek matmul launch")
     }
 
     fn attention(

@@ -8,10 +8,11 @@
 //! of every figure (this is what a non-captured loop pays).
 //!
 //! GEMM rows (`gemm`): burn's matmul on the projections' exact shapes (SigLIP and the VLM at
-//! prefill, the expert in the loop), `M×K · K×N`; both columns hold the same burn matmul (there
-//! is no fused variant), and `kernels_torch.py` times `torch.matmul` (cuBLAS) on the same shapes.
+//! prefill, the expert in the loop), `M×K · K×N`: the first column is the autotuned matmul the
+//! models run, the second cubek's default strategy (burn without `autotune`); `kernels_torch.py`
+//! times `torch.matmul` (cuBLAS) on the same shapes.
 //!
-//! Usage: `kernel-bench [--json PATH] [--md PATH] [--reps N] [--iters N]`
+//! Usage: `kernel-bench [--json PATH] [--md PATH] [--reps N] [--iters N] [--only gemm|kernels]`
 
 mod shared;
 
@@ -22,7 +23,7 @@ use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::DType;
 use reflex_kernels::oracle::Rng;
-use reflex_kernels::{GatherPlan, GluActivation, PackedGateUp, PackedQkv, reference};
+use reflex_kernels::{GatherPlan, GemmStrategy, GluActivation, PackedGateUp, PackedQkv, reference};
 use shared::*;
 
 struct Bench {
@@ -101,20 +102,25 @@ impl Bench {
         )
     }
 
-    /// burn's matmul at every projection shape of one Pi0 chunk (`GEMM_SHAPES`).
+    /// burn's matmul at every projection shape of one Pi0 chunk (`GEMM_SHAPES`): autotuned
+    /// (what the models run) against cubek's default strategy (what burn runs untuned).
     fn gemm(&mut self, dtype: DType) {
         for &(what, m, k, n) in GEMM_SHAPES {
             let x = self.t([m, k], 1.0, dtype);
             let w = self.t([k, n], 0.03, dtype);
-            let us = self.time(|| x.clone().matmul(w.clone()));
+            let run = |s| reflex_kernels::matmul(x.clone(), w.clone(), s).unwrap();
+            let tuned = self.time(|| run(GemmStrategy::Autotuned));
+            let default = self.time(|| run(GemmStrategy::Default));
             let shape = format!("{what} {m}×{k}·{k}×{n}");
-            let tflops = 2.0 * (m * k * n) as f64 / us / 1e6;
+            let tflops = 2.0 * (m * k * n) as f64 / tuned / 1e6;
             println!(
-                "  {:<18} {shape:<30} {:<5} burn matmul {us:>9.1} µs   {tflops:.1} TFLOP/s",
+                "  {:<18} {shape:<30} {:<5} autotuned {tuned:>9.1} µs ({tflops:.1} TFLOP/s)   default {default:>9.1} µs   ×{:.2}",
                 "gemm",
-                dtype_name(dtype)
+                dtype_name(dtype),
+                default / tuned
             );
-            self.rows.push(("gemm".into(), shape, dtype, us, us));
+            self.rows
+                .push(("gemm".into(), shape, dtype, tuned, default));
         }
     }
 
@@ -297,6 +303,7 @@ impl Bench {
 
 fn main() {
     let (mut json, mut md, mut reps, mut iters) = (None, None, 31usize, 20usize);
+    let (mut kernels, mut gemm) = (true, true);
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -304,6 +311,11 @@ fn main() {
             "--md" => md = args.next(),
             "--reps" => reps = args.next().and_then(|s| s.parse().ok()).expect("--reps N"),
             "--iters" => iters = args.next().and_then(|s| s.parse().ok()).expect("--iters N"),
+            "--only" => match args.next().as_deref() {
+                Some("gemm") => kernels = false,
+                Some("kernels") => gemm = false,
+                _ => panic!("--only gemm|kernels"),
+            },
             other => panic!("unknown argument {other}"),
         }
     }
@@ -320,7 +332,9 @@ fn main() {
     for dtype in [DType::BF16, DType::F32] {
         println!("== {} ==", dtype_name(dtype));
         // A panic (a kernel that fails to compile or launch) ends this dtype's rows, not the run.
-        if let Err(e) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| bench.run(dtype)))
+        if kernels
+            && let Err(e) =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| bench.run(dtype)))
         {
             let msg = e
                 .downcast_ref::<String>()
@@ -328,7 +342,9 @@ fn main() {
                 .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()));
             println!("  PANIC: {}", msg.unwrap_or_default());
         }
-        if let Err(e) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| bench.gemm(dtype)))
+        if gemm
+            && let Err(e) =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| bench.gemm(dtype)))
         {
             let msg = e.downcast_ref::<String>().cloned();
             println!("  PANIC in gemm: {}", msg.unwrap_or_default());

@@ -9,7 +9,9 @@
 
 use burn::nn::{Embedding, Linear};
 use burn::prelude::*;
-use reflex_kernels::{GateUpWeights, PackedGateUp, SeparateGateUp, gated_residual};
+use reflex_kernels::{
+    GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, gated_residual,
+};
 use reflex_norm::{AdaptiveRmsNorm, AdaptiveRmsNormConfig, RmsNorm, RmsNormConfig};
 
 use super::activation::Activation;
@@ -224,6 +226,17 @@ fn check_width(what: &str, x: &Tensor<2>, d: usize) -> crate::Result<()> {
     }
 }
 
+/// Columns `start..start + len` of `l` as a linear (views of its weight and bias).
+fn column_view(l: &Linear, start: usize, len: usize) -> Linear {
+    Linear {
+        weight: burn::module::Param::from_tensor(l.weight.val().narrow(1, start, len)),
+        bias: l
+            .bias
+            .as_ref()
+            .map(|b| burn::module::Param::from_tensor(b.val().narrow(0, start, len))),
+    }
+}
+
 /// Q/K/V/O projections of one attention block.
 #[derive(Module, Debug)]
 pub struct AttentionProj {
@@ -235,6 +248,9 @@ pub struct AttentionProj {
     pub v_proj: Linear,
     /// `H·hd → d_model`.
     pub o_proj: Linear,
+    /// Q/K/V packed into one `d_model → (H + 2·KV)·hd` matmul (self-attention on a kernel
+    /// device, packed at load); `q_proj`/`k_proj`/`v_proj` are then column views of it.
+    pub packed_qkv: Option<PackedQkv>,
     /// Query heads.
     pub num_heads: usize,
     /// Key/value heads.
@@ -257,14 +273,47 @@ impl AttentionProj {
         bias: bool,
         out_name: &str,
     ) -> Self {
-        Self {
+        let proj = Self {
             q_proj: vb.linear("q_proj", d_model, num_heads * head_dim, bias),
             k_proj: vb.linear("k_proj", d_kv_in, num_kv_heads * head_dim, bias),
             v_proj: vb.linear("v_proj", d_kv_in, num_kv_heads * head_dim, bias),
             o_proj: vb.linear(out_name, num_heads * head_dim, d_model, bias),
+            packed_qkv: None,
             num_heads,
             num_kv_heads,
             head_dim,
+        };
+        let pack = d_kv_in == d_model
+            && reflex_kernels::fused_enabled()
+            && reflex_kernels::is_kernel_device(&proj.q_proj.weight.device());
+        if pack { proj.into_packed() } else { proj }
+    }
+
+    /// Packs Q/K/V into one matmul ([`AttentionProj::packed_qkv`]); `q_proj`/`k_proj`/`v_proj`
+    /// become column views of the packed weight, so it is held once. Unchanged when the three
+    /// do not share an input width (cross-attention) or a weight is misshaped (a placeholder
+    /// after a recorded load problem: loading fails anyway).
+    pub fn into_packed(self) -> Self {
+        let Ok(packed) = PackedQkv::packed(
+            self.q_proj.clone(),
+            self.k_proj.clone(),
+            self.v_proj.clone(),
+            self.num_heads,
+            self.num_kv_heads,
+            self.head_dim,
+        ) else {
+            return self;
+        };
+        let QkvWeights::Packed(l) = &packed.weights else {
+            return self;
+        };
+        let [h, kv] = [self.num_heads, self.num_kv_heads].map(|n| n * self.head_dim);
+        Self {
+            q_proj: column_view(l, 0, h),
+            k_proj: column_view(l, h, kv),
+            v_proj: column_view(l, h + kv, kv),
+            packed_qkv: Some(packed),
+            ..self
         }
     }
 
@@ -285,6 +334,9 @@ impl AttentionProj {
             shape[R] = self.head_dim;
             x.reshape(shape)
         };
+        if let Some(Ok(qkv)) = self.packed_qkv.as_ref().map(|p| p.forward(h.clone())) {
+            return qkv;
+        }
         (
             split(self.q_proj.forward(h.clone()), self.num_heads),
             split(self.k_proj.forward(h.clone()), self.num_kv_heads),
@@ -569,6 +621,61 @@ mod tests {
             DecoderNormKind::Rms(rms).into(),
             DecoderNormKind::Adaptive(ada).into(),
         ]
+    }
+
+    fn linear(seed: u64, d_in: usize, d_out: usize) -> Linear {
+        let w = tensor(seeded(seed, d_in * d_out), [d_in, d_out], DType::F32);
+        let b = tensor(seeded(seed + 1, d_out), [d_out], DType::F32);
+        Linear {
+            weight: burn::module::Param::from_tensor(w),
+            bias: Some(burn::module::Param::from_tensor(b)),
+        }
+    }
+
+    fn attention_proj(d: usize, d_kv_in: usize) -> AttentionProj {
+        let (h, kvh, hd) = (4, 1, 8);
+        AttentionProj {
+            q_proj: linear(10, d, h * hd),
+            k_proj: linear(12, d_kv_in, kvh * hd),
+            v_proj: linear(14, d_kv_in, kvh * hd),
+            o_proj: linear(16, h * hd, d),
+            packed_qkv: None,
+            num_heads: h,
+            num_kv_heads: kvh,
+            head_dim: hd,
+        }
+    }
+
+    /// Packed, one matmul gives Q/K/V equal to the three projections (to f32 rounding), and the
+    /// views left in `q_proj`/`k_proj`/`v_proj` are the original weights bit for bit.
+    #[test]
+    fn packed_qkv_matches_the_separate_projections() {
+        let (t, d) = (5, 24);
+        let plain = attention_proj(d, d);
+        let packed = attention_proj(d, d).into_packed();
+        assert!(packed.packed_qkv.as_ref().is_some_and(|p| p.is_packed()));
+        let x = tensor(seeded(20, t * d), [t, d], DType::F32);
+        let (q0, k0, v0) = plain.qkv::<2, 3>(x.clone());
+        let (q1, k1, v1) = packed.qkv::<2, 3>(x);
+        for (a, b) in [(q0, q1), (k0, k1), (v0, v1)] {
+            assert_eq!(a.dims(), b.dims());
+            let e = rel_err(&values(b.flatten::<1>(0, 2)), &values(a.flatten::<1>(0, 2)));
+            assert!(e < 1e-6, "rel {e}");
+        }
+        for (a, b) in [
+            (&plain.q_proj, &packed.q_proj),
+            (&plain.k_proj, &packed.k_proj),
+            (&plain.v_proj, &packed.v_proj),
+        ] {
+            assert_eq!(bits(a.weight.val()), bits(b.weight.val()));
+        }
+    }
+
+    /// K/V with another input width (SmolVLA's cross layers) stay separate.
+    #[test]
+    fn cross_attention_projections_do_not_pack() {
+        let p = attention_proj(24, 8).into_packed();
+        assert!(p.packed_qkv.is_none());
     }
 
     fn run(n: &DecoderNorm, x: &Tensor<2>, c: &Tensor<2>) -> (Tensor<2>, Option<Tensor<2>>) {
