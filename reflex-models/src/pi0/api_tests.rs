@@ -88,6 +88,16 @@ fn bad_inputs_are_typed_errors() {
         ModelError::State(_)
     ));
 
+    // Step constants: a non-finite t, a suffix beyond the RoPE table.
+    assert!(matches!(
+        pi0.step_constants(f32::NAN, 0),
+        Err(ModelError::NonFinite(_))
+    ));
+    assert!(matches!(
+        pi0.step_constants(0.5, 9000),
+        Err(ModelError::PositionOutOfRange { .. })
+    ));
+
     // Segment-level checks.
     let e = pi0.embed_text(&[1, 2, 3], &[true, true, true]).unwrap();
     assert!(matches!(

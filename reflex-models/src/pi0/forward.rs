@@ -269,11 +269,45 @@ impl PiModel {
                 x_t.dims(),
             ));
         }
-        let state = self.state_row(state)?;
         let time = self.time_embedding(t)?.cast(self.dtype);
+        self.embed_suffix_timed(x_t, time, state)
+    }
+
+    /// [`PiModel::embed_suffix`] with the time embedding already made (`[1, expert_width]` in
+    /// the compute dtype, [`StepConstants::time`]).
+    fn embed_suffix_timed(
+        &self,
+        x_t: &Tensor<2>,
+        time: Tensor<2>,
+        state: Option<&Tensor<1>>,
+    ) -> Result<Suffix> {
+        let state = self.state_row(state)?;
         Ok(self
             .head
             .embed_suffix(x_t.clone().cast(self.dtype), time, state))
+    }
+
+    /// What a denoising step at `t` reads besides `x_t`, the state and the context: the time
+    /// embedding and RoPE's cos/sin at the suffix positions `first_position + i`. The streaming
+    /// loop makes these once per chunk layout, before its steps, so a recorded loop reads
+    /// buffers made outside the recording.
+    ///
+    /// # Errors
+    /// `t` not finite; a suffix position beyond the RoPE table.
+    pub fn step_constants(&self, t: f32, first_position: usize) -> Result<StepConstants> {
+        if !t.is_finite() {
+            return Err(ModelError::NonFinite("t".into()));
+        }
+        let time = self.time_embedding(t)?.cast(self.dtype);
+        let positions = self.suffix_positions(first_position);
+        self.check_positions(&positions)?;
+        let (cos, sin) = self.rope.cos_sin(&positions, &self.device);
+        Ok(StepConstants {
+            time,
+            cos,
+            sin,
+            rebased: None,
+        })
     }
 
     /// The positions of the suffix tokens: `first_position + i`.
@@ -321,19 +355,39 @@ impl PiModel {
         first_position: usize,
         attend: &mut dyn SuffixAttention,
     ) -> Result<Tensor<2>> {
-        if !t.is_finite() {
-            return Err(ModelError::NonFinite("t".into()));
+        let c = self.step_constants(t, first_position)?;
+        self.denoise_step_prepared(x_t, &c, state, attend)
+    }
+
+    /// [`PiModel::denoise_step_with`] with the step's constants made beforehand
+    /// ([`PiModel::step_constants`]).
+    ///
+    /// # Shapes
+    /// - `x_t`: `[chunk, max_action_dim]`; `state`: `[≤ max_state_dim]` (PI0), `None` (PI0.5)
+    /// - output: `[chunk, max_action_dim]`, f32
+    pub fn denoise_step_prepared(
+        &self,
+        x_t: &Tensor<2>,
+        c: &StepConstants,
+        state: Option<&Tensor<1>>,
+        attend: &mut dyn SuffixAttention,
+    ) -> Result<Tensor<2>> {
+        let a = &self.config.arch;
+        if x_t.dims() != [a.chunk_size, a.max_action_dim] {
+            return Err(shape_err(
+                "x_t",
+                [a.chunk_size, a.max_action_dim],
+                x_t.dims(),
+            ));
         }
-        let Suffix { embs, cond } = self.embed_suffix(x_t, t, state)?;
-        let positions = self.suffix_positions(first_position);
-        self.check_positions(&positions)?;
-        let (cos, sin) = self.rope.cos_sin(&positions, &self.device);
+        let Suffix { embs, cond } = self.embed_suffix_timed(x_t, c.time.clone(), state)?;
+        let (cos, sin) = (&c.cos, &c.sin);
         let expert = &self.paligemma_with_expert.gemma_expert;
         let mut x = embs;
         for (l, layer) in expert.layers.iter().enumerate() {
             let p = layer.pre_attention(&x, cond.as_ref())?;
-            let q = rope(p.q, &cos, &sin)?;
-            let k = rope(p.k, &cos, &sin)?;
+            let q = rope(p.q, cos, sin)?;
+            let k = rope(p.k, cos, sin)?;
             let a = attend.attend(l, q, k, p.v)?;
             x = layer.post_attention(x, a, p.gate, cond.as_ref())?;
         }
@@ -345,6 +399,20 @@ impl PiModel {
             .velocity(h.narrow(0, s - chunk, chunk))
             .cast(DType::F32))
     }
+}
+
+/// What one denoising step reads that depends only on `t` and the suffix positions
+/// ([`PiModel::step_constants`]; SmolVLA's `step_constants` fills `rebased` too).
+#[derive(Debug, Clone)]
+pub struct StepConstants {
+    /// The sinusoidal time embedding `[1, expert_width]` in the compute dtype.
+    pub time: Tensor<2>,
+    /// RoPE's cos at the suffix positions `[S, hd/2]`, f32.
+    pub cos: Tensor<2>,
+    /// RoPE's sin at the suffix positions `[S, hd/2]`, f32.
+    pub sin: Tensor<2>,
+    /// SmolVLA's cross layers: cos/sin at the query positions re-based to `0..chunk`.
+    pub rebased: Option<(Tensor<2>, Tensor<2>)>,
 }
 
 /// The attention of the expert's suffix in layer `layer`, given its rotated queries

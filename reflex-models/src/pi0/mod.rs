@@ -12,7 +12,7 @@ pub mod paths;
 pub(crate) mod sample;
 
 pub use context::{Context, LayerKv, SegmentKv};
-pub use forward::{ConcatAttention, Embedded, SuffixAttention};
+pub use forward::{ConcatAttention, Embedded, StepConstants, SuffixAttention};
 pub use head::{Pi0Head, Pi05Head, PiHead, Suffix};
 pub use infer::reconcile;
 pub use model::{LoadOptions, LoadedPi, PaliGemma, PaliGemmaWithExpert, PiModel};

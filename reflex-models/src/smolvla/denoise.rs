@@ -11,7 +11,7 @@ use super::model::SmolVlaModel;
 use crate::config::ExpertLayerKind;
 use crate::error::{ModelError, Result};
 use crate::pi0::forward::shape_err;
-use crate::pi0::{ConcatAttention, Context, LayerKv, SuffixAttention};
+use crate::pi0::{ConcatAttention, Context, LayerKv, StepConstants, SuffixAttention};
 
 /// The cross layers' keys and values for one context: per expert layer `l` that cross-attends,
 /// `k_proj(K_l)` and `v_proj(V_l)` of the context's cached VLM keys (already rotated) and
@@ -122,6 +122,31 @@ impl SmolVlaModel {
             .embs)
     }
 
+    /// What a denoising step at `t` reads besides `x_t` and the context: the time embedding,
+    /// RoPE's cos/sin at the self layers' positions `first_position + i` and at the cross
+    /// layers' re-based positions `0..chunk`. The streaming loop makes these once per chunk
+    /// layout, before its steps, so a recorded loop reads buffers made outside the recording.
+    ///
+    /// # Errors
+    /// `t` not finite; a position beyond the RoPE table.
+    pub fn step_constants(&self, t: f32, first_position: usize) -> Result<StepConstants> {
+        if !t.is_finite() {
+            return Err(ModelError::NonFinite("t".into()));
+        }
+        let time = self.time_embedding(t)?.cast(self.dtype);
+        let positions = self.suffix_positions(first_position);
+        self.check_positions(&positions)?;
+        let (cos, sin) = self.rope.cos_sin(&positions, &self.device);
+        // Cross layers re-base the query positions to start at 0 (LeRobot subtracts the minimum).
+        let rebased: Vec<usize> = (0..self.arch.chunk_size).collect();
+        Ok(StepConstants {
+            time,
+            cos,
+            sin,
+            rebased: Some(self.rope.cos_sin(&rebased, &self.device)),
+        })
+    }
+
     /// The expert's rule for its own tokens: causal ([`SuffixRule::smolvla`]).
     pub fn suffix_rule(&self) -> SuffixRule {
         suffix_rule(self.arch.chunk_size)
@@ -166,21 +191,43 @@ impl SmolVlaModel {
         cross: &CrossKv,
         attend: &mut dyn SuffixAttention,
     ) -> Result<Tensor<2>> {
-        if !t.is_finite() {
-            return Err(ModelError::NonFinite("t".into()));
-        }
+        let c = self.step_constants(t, first_position)?;
+        self.denoise_step_prepared(x_t, &c, cross, attend)
+    }
+
+    /// [`SmolVlaModel::denoise_step_with`] with the step's constants made beforehand
+    /// ([`SmolVlaModel::step_constants`]).
+    ///
+    /// # Shapes
+    /// - `x_t`: `[chunk, max_action_dim]`; output: `[chunk, max_action_dim]`, f32
+    pub fn denoise_step_prepared(
+        &self,
+        x_t: &Tensor<2>,
+        c: &StepConstants,
+        cross: &CrossKv,
+        attend: &mut dyn SuffixAttention,
+    ) -> Result<Tensor<2>> {
         let n = self.num_layers();
         if cross.layers.len() != n {
             return Err(shape_err("cross K/V layers", n, cross.layers.len()));
         }
-        let mut x = self.embed_suffix(x_t, t)?;
+        let a = &self.arch;
+        if x_t.dims() != [a.chunk_size, a.max_action_dim] {
+            return Err(shape_err(
+                "x_t",
+                [a.chunk_size, a.max_action_dim],
+                x_t.dims(),
+            ));
+        }
+        let mut x = self
+            .head
+            .embed_suffix(x_t.clone().cast(self.dtype), c.time.clone(), None)
+            .embs;
         let chunk = self.arch.chunk_size;
-        let positions = self.suffix_positions(first_position);
-        self.check_positions(&positions)?;
-        let (cos, sin) = self.rope.cos_sin(&positions, &self.device);
-        // Cross layers re-base the query positions to start at 0 (LeRobot subtracts the minimum).
-        let rebased: Vec<usize> = (0..chunk).collect();
-        let (cos0, sin0) = self.rope.cos_sin(&rebased, &self.device);
+        let (cos, sin) = (&c.cos, &c.sin);
+        let (cos0, sin0) = c.rebased.as_ref().ok_or_else(|| {
+            ModelError::Config("SmolVLA's step constants lack the cross layers' cos/sin".into())
+        })?;
         let (heads, hd) = (self.arch.expert.num_heads, self.arch.expert.head_dim);
         let expert = &self.vlm_with_expert.lm_expert;
         for (l, (layer, kind)) in expert
@@ -192,8 +239,8 @@ impl SmolVlaModel {
             let a = match kind {
                 ExpertLayerKind::SelfAttn => {
                     let p = layer.pre_attention(&x, None)?;
-                    let q = rope(p.q, &cos, &sin)?;
-                    let k = rope(p.k, &cos, &sin)?;
+                    let q = rope(p.q, cos, sin)?;
+                    let k = rope(p.k, cos, sin)?;
                     attend.attend(l, q, k, p.v)?
                 }
                 ExpertLayerKind::CrossAttn => {
@@ -206,7 +253,7 @@ impl SmolVlaModel {
                         .q_proj
                         .forward(h)
                         .reshape([chunk, heads, hd]);
-                    let q = rope(q, &cos0, &sin0)?;
+                    let q = rope(q, cos0, sin0)?;
                     dynamic_attention(
                         q.unsqueeze_dim(0),
                         kv.k.clone().unsqueeze_dim(0),

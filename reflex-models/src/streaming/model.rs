@@ -13,7 +13,9 @@ use reflex_cache::{RopeTable, SuffixRule};
 
 use crate::config::PiVariant;
 use crate::error::{ModelError, Result};
-use crate::pi0::{Context, Embedded, FrameInputs, LayerKv, Noise, PiModel, SuffixAttention};
+use crate::pi0::{
+    Context, Embedded, FrameInputs, LayerKv, Noise, PiModel, StepConstants, SuffixAttention,
+};
 use crate::smolvla::{CrossKv, SmolVlaModel};
 
 /// Sizes the policy needs from a model.
@@ -233,18 +235,25 @@ pub trait StreamingModel: Send + Sync + 'static {
     fn begin_chunk(&self, state: Option<&Tensor<1>>, context: &Context)
     -> Result<Self::ChunkState>;
 
-    /// One denoising step: the velocity `[H, max_action_dim]` f32 at `(x_t, t)`, with the
-    /// expert's dynamic tokens at positions `first_position + i` and their per-layer attention
+    /// What the step at `t` reads that depends only on `t` and the expert's dynamic positions
+    /// `first_position + i` (the time embedding, RoPE's cos/sin): made for every step of the
+    /// schedule before the loop runs.
+    ///
+    /// # Errors
+    /// `t` not finite; a position beyond the RoPE table.
+    fn step_constants(&self, t: f32, first_position: usize) -> Result<StepConstants>;
+
+    /// One denoising step: the velocity `[H, max_action_dim]` f32 at `x_t`, with the step's
+    /// constants from [`StreamingModel::step_constants`] and the expert's per-layer attention
     /// left to `attend`.
     ///
     /// # Errors
-    /// As the model's `denoise_step_with`.
+    /// As the model's `denoise_step_prepared`.
     fn step(
         &self,
         x_t: &Tensor<2>,
-        t: f32,
+        constants: &StepConstants,
         chunk: &Self::ChunkState,
-        first_position: usize,
         attend: &mut dyn SuffixAttention,
     ) -> Result<Tensor<2>>;
 }
@@ -389,15 +398,18 @@ impl StreamingModel for PiModel {
         Ok(state.cloned())
     }
 
+    fn step_constants(&self, t: f32, first_position: usize) -> Result<StepConstants> {
+        PiModel::step_constants(self, t, first_position)
+    }
+
     fn step(
         &self,
         x_t: &Tensor<2>,
-        t: f32,
+        constants: &StepConstants,
         chunk: &Self::ChunkState,
-        first_position: usize,
         attend: &mut dyn SuffixAttention,
     ) -> Result<Tensor<2>> {
-        self.denoise_step_with(x_t, t, chunk.as_ref(), first_position, attend)
+        self.denoise_step_prepared(x_t, constants, chunk.as_ref(), attend)
     }
 }
 
@@ -552,14 +564,17 @@ impl StreamingModel for SmolVlaModel {
         self.cross_kv(context)
     }
 
+    fn step_constants(&self, t: f32, first_position: usize) -> Result<StepConstants> {
+        SmolVlaModel::step_constants(self, t, first_position)
+    }
+
     fn step(
         &self,
         x_t: &Tensor<2>,
-        t: f32,
+        constants: &StepConstants,
         chunk: &Self::ChunkState,
-        first_position: usize,
         attend: &mut dyn SuffixAttention,
     ) -> Result<Tensor<2>> {
-        self.denoise_step_with(x_t, t, first_position, chunk, attend)
+        self.denoise_step_prepared(x_t, constants, chunk, attend)
     }
 }

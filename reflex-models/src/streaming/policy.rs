@@ -16,7 +16,7 @@ use super::error::StreamError;
 use super::report::{ActTiming, Chunk, MemoryReport, Observed, PolicyStats};
 use super::window::{Frame, StoredFrame, causal_drift};
 use super::{ModelGeometry, Strategy, StreamConfig, StreamingModel};
-use crate::pi0::{Context, LayerKv, Noise, SuffixAttention, euler_times};
+use crate::pi0::{Context, LayerKv, Noise, StepConstants, SuffixAttention, euler_times};
 
 /// Locks a mutex, recovering from poisoning: every critical section below only calls fallible
 /// cache methods that validate before they write, so a panic elsewhere cannot leave the state
@@ -542,18 +542,20 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         self.settle()?;
         let head_time = t_head.elapsed();
         let plain = |x| {
+            let t = Instant::now();
+            let plan = LoopPlan::new(model, &self.layout, merged, self.steps)?;
+            let plan_time = t.elapsed();
             chunk_loop(
                 model,
                 &self.state,
-                &self.layout,
-                self.steps,
+                &plan,
                 strategy,
                 merged,
                 x,
                 state,
                 &|| self.settle(),
             )
-            .map(|(x, prepare, loop_time)| (x, prepare + head_time, loop_time))
+            .map(|(x, prepare, loop_time)| (x, prepare + plan_time + head_time, loop_time))
         };
         if !self.config.capture_loop {
             return plain(x);
@@ -582,13 +584,15 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         }
         // Second chunk of this key: record, then replay for this chunk's actions.
         let inputs = Arc::new(Mutex::new(LoopInputs::copy_of(&x, state)));
+        // Made here, outside the recording: the graph reads these buffers, it does not upload them.
+        let plan = LoopPlan::new(model, &self.layout, merged, self.steps)?;
         let run: LoopFn = {
             let (model, shared, inputs) = (
                 Arc::clone(&self.model),
                 Arc::clone(&self.state),
                 Arc::clone(&inputs),
             );
-            let (layout, steps, merged) = (self.layout, self.steps, merged.clone());
+            let merged = merged.clone();
             Box::new(move || {
                 let (x, s) = {
                     let i = lock(&inputs);
@@ -599,8 +603,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
                 chunk_loop(
                     model.as_ref(),
                     &shared,
-                    &layout,
-                    steps,
+                    &plan,
                     strategy,
                     &merged,
                     x,
@@ -674,8 +677,7 @@ fn write_head<M: StreamingModel>(
 fn chunk_loop<M: StreamingModel>(
     model: &M,
     shared: &Mutex<State>,
-    layout: &CacheLayout,
-    steps: usize,
+    plan: &LoopPlan,
     strategy: Strategy,
     merged: &MergedContext,
     x: Tensor<2>,
@@ -687,28 +689,53 @@ fn chunk_loop<M: StreamingModel>(
     let context = merged_rows(&lock(shared).cache, merged, head)?;
     let chunk = model.begin_chunk(state, &context)?;
     drop(context);
-    let mask = mask_tensor(&expert_mask(layout, merged, model, head)?, model.device());
     settle()?;
     let prepare = t.elapsed();
 
     let t = Instant::now();
-    let first = merged.first_dynamic_position() + head;
-    let (dt, times) = euler_times(steps);
     let mut attend = MergedAttention {
         state: shared,
-        mask,
+        mask: plan.mask.clone(),
         head_rows: head,
         write: true,
     };
     let mut x = x;
-    for (k, t) in times.into_iter().enumerate() {
+    for (k, constants) in plan.steps.iter().enumerate() {
         // NaiveCache: D's K/V from the first step stay for every later step.
         attend.write = k == 0 || strategy != Strategy::NaiveCache;
-        let v = model.step(&x, t, &chunk, first, &mut attend)?;
-        x = x + v.mul_scalar(dt);
+        let v = model.step(&x, constants, &chunk, &mut attend)?;
+        x = x + v.mul_scalar(plan.dt);
     }
     settle()?;
     Ok((x, prepare, t.elapsed()))
+}
+
+/// What every chunk with one merged layout and step count reads besides the cache, `x` and the
+/// state: the expert's mask, the Euler step and every step's constants (time embedding, RoPE
+/// cos/sin). Made before the loop, so a recorded loop reads device buffers made outside it.
+struct LoopPlan {
+    mask: Tensor<4, Bool>,
+    dt: f32,
+    steps: Vec<StepConstants>,
+}
+
+impl LoopPlan {
+    fn new<M: StreamingModel>(
+        model: &M,
+        layout: &CacheLayout,
+        merged: &MergedContext,
+        steps: usize,
+    ) -> Result<Self, StreamError> {
+        let head = model.head_rows();
+        let mask = mask_tensor(&expert_mask(layout, merged, model, head)?, model.device());
+        let first = merged.first_dynamic_position() + head;
+        let (dt, times) = euler_times(steps);
+        let steps = times
+            .into_iter()
+            .map(|t| model.step_constants(t, first))
+            .collect::<crate::Result<Vec<_>>>()?;
+        Ok(Self { mask, dt, steps })
+    }
 }
 
 /// Views of the merged buffer's first `context_len + extra` rows of every layer (the `P` and

@@ -11,7 +11,7 @@ use reflex_cache::{RopeTable, SuffixRule};
 use reflex_models::PiModel;
 use reflex_models::Result;
 use reflex_models::pi0::{
-    Context, Embedded, FrameInputs, LayerKv, Noise, SegmentKv, SuffixAttention,
+    Context, Embedded, FrameInputs, LayerKv, Noise, SegmentKv, StepConstants, SuffixAttention,
 };
 use reflex_models::streaming::{ModelGeometry, Strategy, StreamingModel, StreamingPolicy};
 
@@ -97,15 +97,17 @@ impl StreamingModel for Counting {
     ) -> Result<Self::ChunkState> {
         self.inner.begin_chunk(state, context)
     }
+    fn step_constants(&self, t: f32, first_position: usize) -> Result<StepConstants> {
+        self.inner.step_constants(t, first_position)
+    }
     fn step(
         &self,
         x_t: &Tensor<2>,
-        t: f32,
+        constants: &StepConstants,
         chunk: &Self::ChunkState,
-        first_position: usize,
         attend: &mut dyn SuffixAttention,
     ) -> Result<Tensor<2>> {
-        self.inner.step(x_t, t, chunk, first_position, attend)
+        self.inner.step(x_t, constants, chunk, attend)
     }
 }
 
