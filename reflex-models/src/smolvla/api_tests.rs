@@ -148,6 +148,16 @@ fn bad_inputs_are_typed_errors() {
         m.encode_state(&state, &short_ctx, 18),
         Err(ModelError::Shape { .. })
     ));
+    // A cross mask made for another context length.
+    let other = m.cross_mask(&ctx.valid[..ctx.valid.len() - 1]);
+    assert!(matches!(
+        m.cross_kv_masked(ctx, other),
+        Err(ModelError::Shape { .. })
+    ));
+    assert!(matches!(
+        m.step_constants(f32::INFINITY, 19),
+        Err(ModelError::NonFinite(_))
+    ));
     let mut cross = m.cross_kv(ctx).unwrap();
     cross.layers.pop();
     let mut attend = crate::pi0::ConcatAttention::new(ctx, &m.suffix_rule(), &device);

@@ -52,7 +52,26 @@ impl SmolVlaModel {
     /// # Errors
     /// A context whose layer count or K/V shape does not match the model.
     pub fn cross_kv(&self, context: &Context) -> Result<CrossKv> {
+        self.cross_kv_masked(context, self.cross_mask(&context.valid))
+    }
+
+    /// The cross layers' mask over a context of validity `valid`: `[1, 1, chunk, Tc]`, true =
+    /// masked out. Depends only on `valid`, so a loop makes it once per layout.
+    pub fn cross_mask(&self, valid: &[bool]) -> Tensor<4, Bool> {
+        mask_tensor(&cross_mask(valid, self.arch.chunk_size), &self.device)
+    }
+
+    /// [`SmolVlaModel::cross_kv`] with the mask made beforehand ([`SmolVlaModel::cross_mask`]
+    /// of `context.valid`).
+    ///
+    /// # Errors
+    /// As [`SmolVlaModel::cross_kv`]; a mask not `[1, 1, chunk, Tc]`.
+    pub fn cross_kv_masked(&self, context: &Context, mask: Tensor<4, Bool>) -> Result<CrossKv> {
         self.check_context(context)?;
+        let want = [1, 1, self.arch.chunk_size, context.len()];
+        if mask.dims() != want {
+            return Err(shape_err("cross mask", want, mask.dims()));
+        }
         let (kvh, hd) = self.kv_shape();
         let tc = context.len();
         let experts = &self.vlm_with_expert.lm_expert.layers;
@@ -83,10 +102,7 @@ impl SmolVlaModel {
         Ok(CrossKv {
             layers,
             valid: context.valid.clone(),
-            mask: mask_tensor(
-                &cross_mask(&context.valid, self.arch.chunk_size),
-                &self.device,
-            ),
+            mask,
         })
     }
 

@@ -10,11 +10,10 @@
 //!   before each replay;
 //! - the weights (the model `Arc` the recorded closure holds);
 //! - what depends only on the layout and the fixed Euler schedule (the expert's mask, every
-//!   step's time embedding and RoPE cos/sin of `D`'s positions): the policy's `LoopPlan`, made
-//!   on the device before recording and moved into the closure, so the graph reads them;
-//! - SmolVLA's cross-layer mask, built in `begin_chunk` from the context's validity: uploaded
-//!   inside the recorded closure, so the graph holds it as a copy from host memory that cubecl
-//!   keeps alive with it, valid for every chunk with the same key.
+//!   step's time embedding and RoPE cos/sin of `D`'s positions, the model's chunk constants
+//!   such as SmolVLA's cross-layer mask): the policy's `LoopPlan`, made on the device before
+//!   recording and moved into the closure, so the graph reads them and uploads nothing of ours
+//!   (cubecl's own per-launch metadata aside).
 //!
 //! The actions come out in the graph's own output buffer, which the next replay overwrites:
 //! `act` hands back a copy.

@@ -134,6 +134,9 @@ pub trait StreamingModel: Send + Sync + 'static {
     /// The per-chunk, timestep-independent work every denoising step of a chunk reuses.
     type ChunkState;
 
+    /// What the per-chunk work reads that depends only on the merged layout.
+    type ChunkConstants: Send + 'static;
+
     /// A short name (`"pi0"`, `"pi05"`, `"smolvla"`).
     fn name(&self) -> &'static str;
 
@@ -227,13 +230,25 @@ pub trait StreamingModel: Send + Sync + 'static {
         position: usize,
     ) -> Result<Option<Vec<LayerKv>>>;
 
-    /// The per-chunk work over `context` = the merged `P`, window and head rows (SmolVLA: the
-    /// cross layers' K/V; PI0: the state).
+    /// What [`StreamingModel::begin_chunk`] reads that depends only on the context's validity
+    /// (SmolVLA: the cross layers' mask; PI0: nothing), made before the loop.
     ///
     /// # Errors
     /// As the model's per-chunk functions.
-    fn begin_chunk(&self, state: Option<&Tensor<1>>, context: &Context)
-    -> Result<Self::ChunkState>;
+    fn chunk_constants(&self, context_valid: &[bool]) -> Result<Self::ChunkConstants>;
+
+    /// The per-chunk work over `context` = the merged `P`, window and head rows (SmolVLA: the
+    /// cross layers' K/V; PI0: the state), with `constants` from
+    /// [`StreamingModel::chunk_constants`] of `context.valid`.
+    ///
+    /// # Errors
+    /// As the model's per-chunk functions.
+    fn begin_chunk(
+        &self,
+        state: Option<&Tensor<1>>,
+        context: &Context,
+        constants: &Self::ChunkConstants,
+    ) -> Result<Self::ChunkState>;
 
     /// What the step at `t` reads that depends only on `t` and the expert's dynamic positions
     /// `first_position + i` (the time embedding, RoPE's cos/sin): made for every step of the
@@ -262,6 +277,7 @@ impl StreamingModel for PiModel {
     /// The chunk's state (PI0) or nothing (PI0.5): the expert embeds it at every step, as
     /// `sample_actions` does.
     type ChunkState = Option<Tensor<1>>;
+    type ChunkConstants = ();
 
     fn name(&self) -> &'static str {
         match self.variant() {
@@ -390,10 +406,15 @@ impl StreamingModel for PiModel {
         Ok(None)
     }
 
+    fn chunk_constants(&self, _context_valid: &[bool]) -> Result<Self::ChunkConstants> {
+        Ok(())
+    }
+
     fn begin_chunk(
         &self,
         state: Option<&Tensor<1>>,
         _context: &Context,
+        _constants: &Self::ChunkConstants,
     ) -> Result<Self::ChunkState> {
         Ok(state.cloned())
     }
@@ -416,6 +437,8 @@ impl StreamingModel for PiModel {
 impl StreamingModel for SmolVlaModel {
     /// The cross layers' K/V of the chunk's `[P; W; state]`.
     type ChunkState = CrossKv;
+    /// The cross layers' mask over the context.
+    type ChunkConstants = Tensor<4, Bool>;
 
     fn name(&self) -> &'static str {
         "smolvla"
@@ -556,12 +579,17 @@ impl StreamingModel for SmolVlaModel {
         Ok(Some(self.rotate_segment(&seg)?.layers))
     }
 
+    fn chunk_constants(&self, context_valid: &[bool]) -> Result<Self::ChunkConstants> {
+        Ok(self.cross_mask(context_valid))
+    }
+
     fn begin_chunk(
         &self,
         _state: Option<&Tensor<1>>,
         context: &Context,
+        constants: &Self::ChunkConstants,
     ) -> Result<Self::ChunkState> {
-        self.cross_kv(context)
+        self.cross_kv_masked(context, constants.clone())
     }
 
     fn step_constants(&self, t: f32, first_position: usize) -> Result<StepConstants> {

@@ -677,7 +677,7 @@ fn write_head<M: StreamingModel>(
 fn chunk_loop<M: StreamingModel>(
     model: &M,
     shared: &Mutex<State>,
-    plan: &LoopPlan,
+    plan: &LoopPlan<M>,
     strategy: Strategy,
     merged: &MergedContext,
     x: Tensor<2>,
@@ -687,7 +687,7 @@ fn chunk_loop<M: StreamingModel>(
     let t = Instant::now();
     let head = model.head_rows();
     let context = merged_rows(&lock(shared).cache, merged, head)?;
-    let chunk = model.begin_chunk(state, &context)?;
+    let chunk = model.begin_chunk(state, &context, &plan.chunk)?;
     drop(context);
     settle()?;
     let prepare = t.elapsed();
@@ -711,16 +711,18 @@ fn chunk_loop<M: StreamingModel>(
 }
 
 /// What every chunk with one merged layout and step count reads besides the cache, `x` and the
-/// state: the expert's mask, the Euler step and every step's constants (time embedding, RoPE
-/// cos/sin). Made before the loop, so a recorded loop reads device buffers made outside it.
-struct LoopPlan {
+/// state: the expert's mask, the Euler step, every step's constants (time embedding, RoPE
+/// cos/sin) and the model's per-chunk constants (SmolVLA's cross mask). Made before the loop,
+/// so a recorded loop reads device buffers made outside it.
+struct LoopPlan<M: StreamingModel> {
     mask: Tensor<4, Bool>,
     dt: f32,
     steps: Vec<StepConstants>,
+    chunk: M::ChunkConstants,
 }
 
-impl LoopPlan {
-    fn new<M: StreamingModel>(
+impl<M: StreamingModel> LoopPlan<M> {
+    fn new(
         model: &M,
         layout: &CacheLayout,
         merged: &MergedContext,
@@ -734,7 +736,14 @@ impl LoopPlan {
             .into_iter()
             .map(|t| model.step_constants(t, first))
             .collect::<crate::Result<Vec<_>>>()?;
-        Ok(Self { mask, dt, steps })
+        let rows = merged.context_len() + head;
+        let chunk = model.chunk_constants(&merged.key_valid()[..rows])?;
+        Ok(Self {
+            mask,
+            dt,
+            steps,
+            chunk,
+        })
     }
 }
 

@@ -25,6 +25,7 @@ struct Counting {
 
 impl StreamingModel for Counting {
     type ChunkState = <PiModel as StreamingModel>::ChunkState;
+    type ChunkConstants = <PiModel as StreamingModel>::ChunkConstants;
 
     fn name(&self) -> &'static str {
         "counting pi0"
@@ -94,8 +95,12 @@ impl StreamingModel for Counting {
         &self,
         state: Option<&Tensor<1>>,
         context: &Context,
+        constants: &Self::ChunkConstants,
     ) -> Result<Self::ChunkState> {
-        self.inner.begin_chunk(state, context)
+        self.inner.begin_chunk(state, context, constants)
+    }
+    fn chunk_constants(&self, context_valid: &[bool]) -> Result<Self::ChunkConstants> {
+        self.inner.chunk_constants(context_valid)
     }
     fn step_constants(&self, t: f32, first_position: usize) -> Result<StepConstants> {
         self.inner.step_constants(t, first_position)
