@@ -653,17 +653,22 @@ def targets(table, reports):
 
     # 5. peak memory flat in N beyond the cache
     rep10, rep1 = reports.get("pi0"), reports.get("pi0_n1")
-    c = {}
+    c, live = {}, {}
     if rep10:
         for p in rep10.get("window_sweep") or []:
             c[p.get("window")] = num(p.get("cache_bytes"))
+            both = p.get("device_in_use_bytes") or [None, None]
+            live[p.get("window")] = num(both[1]) if len(both) > 1 else None
     m10 = next((r.get("mem") for r in table.get("pi0_n10", []) if r["impl"] == "Reflex" and r.get("status") == "ok"), None)
     m1 = next((r.get("mem") for r in table.get("pi0_n1", []) if r["impl"] == "Reflex" and r.get("status") == "ok" and not r.get("act_only")), None)
     gpu10 = find_gpu_bytes(rx10) if rx10 else None
     gpu1 = find_gpu_bytes(r1) if r1 else None
     cache_d = (c[10] - c[1]) if c.get(10) is not None and c.get(1) is not None else None
     cache_s = f"Reflex cache N=1 {gib(c.get(1))} GiB, N=10 {gib(c.get(10))} GiB (+{gib(cache_d)})" if cache_d is not None else "Reflex cache bytes at N=1/N=10 not both known"
-    if gpu10 is not None and gpu1 is not None and cache_d is not None:
+    if live.get(10) is not None and live.get(1) is not None and cache_d is not None:
+        extra = (live[10] - live[1]) - cache_d
+        lines.append(f"Peak memory flat in N beyond the cache: Reflex alone on the device (the pi0 run's N sweep, live bytes after each chunk: weights, cache, recorded graph and its buffers) N=1 {gib(live[1])}, N=10 {gib(live[10])} GiB; {cache_s}; growth beyond the cache {gib(extra)} GiB: {verdict(extra <= 0.05 * live[1])} (≤ 5 % of N=1 counted as flat).")
+    elif gpu10 is not None and gpu1 is not None and cache_d is not None:
         extra = (gpu10 - gpu1) - cache_d
         lines.append(f"Peak memory flat in N beyond the cache: Reflex device peak N=1 {gib(gpu1)}, N=10 {gib(gpu10)} GiB; {cache_s}; growth beyond the cache {gib(extra)} GiB: {verdict(extra <= 0.05 * gpu1)} (≤ 5 % of the N=1 peak counted as flat).")
     elif m10 and m1 and m10[0] is not None and m1[0] is not None and cache_d is not None:

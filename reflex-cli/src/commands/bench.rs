@@ -167,6 +167,10 @@ pub struct WindowPoint {
     pub reflex_ms: Option<Percentiles>,
     /// Reflex's cache bytes.
     pub cache_bytes: usize,
+    /// Device bytes in live allocations (weights, cache, recorded graphs, buffers kept between
+    /// chunks), the largest value read right after each measured `act`: Standard, then Reflex,
+    /// each policy alone on the device. `None` where the backend has no pool report (CPU).
+    pub device_in_use_bytes: [Option<u64>; 2],
 }
 
 /// One cell of the chunk-size sweep.
@@ -355,6 +359,7 @@ fn go<M: StreamingModel + 'static>(
     for (wi, &n) in args.windows.iter().enumerate() {
         let cfg = StreamConfig::new(n, 0, frame_len).with_capture_loop(capture);
         let mut lat = [Vec::new(), Vec::new()];
+        let mut in_use: [Option<u64>; 2] = [None, None];
         let mut cache_bytes = 0;
         for (i, st) in [Strategy::Standard, Strategy::Reflex]
             .into_iter()
@@ -372,6 +377,10 @@ fn go<M: StreamingModel + 'static>(
                 let chunk = p.act(s.state(model.as_ref(), k).as_ref(), Noise::Seeded(k as u64))?;
                 if k >= warm {
                     lat[i].push(chunk.timing.total.as_secs_f64() * 1e3);
+                    // Timed stages end in a device sync: what is live now is what stays.
+                    if let Some(u) = device.memory_pool_usage() {
+                        in_use[i] = Some(in_use[i].unwrap_or(0).max(u.bytes_in_use));
+                    }
                 }
             }
             cache_bytes = p.memory_report().total_bytes;
@@ -381,6 +390,7 @@ fn go<M: StreamingModel + 'static>(
             standard_ms: Percentiles::from_samples(&lat[0]),
             reflex_ms: Percentiles::from_samples(&lat[1]),
             cache_bytes,
+            device_in_use_bytes: in_use,
         });
         progress.set(io, wi as u64 + 1, &format!("N = {n}"));
     }
@@ -516,18 +526,22 @@ pub fn markdown(r: &BenchReport) -> String {
     let _ = writeln!(t, "\n## Window sweep (act latency, p50 / p95 ms)\n");
     let _ = writeln!(
         t,
-        "| N | Standard | Reflex | Standard / Reflex | Reflex cache memory |"
+        "| N | Standard | Reflex | Standard / Reflex | Reflex cache memory | device in use, Standard / Reflex |"
     );
-    let _ = writeln!(t, "|---|---|---|---|---|");
+    let _ = writeln!(t, "|---|---|---|---|---|---|");
+    let bytes = |b: Option<u64>| b.map_or_else(|| "–".to_string(), human_bytes);
     for w in &r.window_sweep {
+        let [st, rx] = w.device_in_use_bytes;
         let _ = writeln!(
             t,
-            "| {} | {} | {} | {:.2}× | {} |",
+            "| {} | {} | {} | {:.2}× | {} | {} / {} |",
             w.window,
             p50_p95(&w.standard_ms),
             p50_p95(&w.reflex_ms),
             p50(&w.standard_ms) / p50(&w.reflex_ms),
-            human_bytes(w.cache_bytes as u64)
+            human_bytes(w.cache_bytes as u64),
+            bytes(st),
+            bytes(rx)
         );
     }
     let _ = writeln!(
