@@ -21,6 +21,14 @@ pub struct Embedded {
     pub valid: Vec<bool>,
 }
 
+/// `x_t` must be `[chunk, max_action_dim]`.
+pub(crate) fn check_x_t(x_t: &Tensor<2>, chunk: usize, max_action_dim: usize) -> Result<()> {
+    if x_t.dims() != [chunk, max_action_dim] {
+        return Err(shape_err("x_t", [chunk, max_action_dim], x_t.dims()));
+    }
+    Ok(())
+}
+
 pub(crate) fn shape_err(
     what: &str,
     expected: impl std::fmt::Debug,
@@ -261,14 +269,6 @@ impl PiModel {
         t: f32,
         state: Option<&Tensor<1>>,
     ) -> Result<Suffix> {
-        let a = &self.config.arch;
-        if x_t.dims() != [a.chunk_size, a.max_action_dim] {
-            return Err(shape_err(
-                "x_t",
-                [a.chunk_size, a.max_action_dim],
-                x_t.dims(),
-            ));
-        }
         let time = self.time_embedding(t)?.cast(self.dtype);
         self.embed_suffix_timed(x_t, time, state)
     }
@@ -281,6 +281,8 @@ impl PiModel {
         time: Tensor<2>,
         state: Option<&Tensor<1>>,
     ) -> Result<Suffix> {
+        let a = &self.config.arch;
+        check_x_t(x_t, a.chunk_size, a.max_action_dim)?;
         let state = self.state_row(state)?;
         Ok(self
             .head
@@ -372,14 +374,6 @@ impl PiModel {
         state: Option<&Tensor<1>>,
         attend: &mut dyn SuffixAttention,
     ) -> Result<Tensor<2>> {
-        let a = &self.config.arch;
-        if x_t.dims() != [a.chunk_size, a.max_action_dim] {
-            return Err(shape_err(
-                "x_t",
-                [a.chunk_size, a.max_action_dim],
-                x_t.dims(),
-            ));
-        }
         let Suffix { embs, cond } = self.embed_suffix_timed(x_t, c.time.clone(), state)?;
         let (cos, sin) = (&c.cos, &c.sin);
         let expert = &self.paligemma_with_expert.gemma_expert;

@@ -10,7 +10,7 @@ use super::masks::{cross_mask, suffix_rule};
 use super::model::SmolVlaModel;
 use crate::config::ExpertLayerKind;
 use crate::error::{ModelError, Result};
-use crate::pi0::forward::shape_err;
+use crate::pi0::forward::{check_x_t, shape_err};
 use crate::pi0::{ConcatAttention, Context, LayerKv, StepConstants, SuffixAttention};
 
 /// The cross layers' keys and values for one context: per expert layer `l` that cross-attends,
@@ -123,15 +123,14 @@ impl SmolVlaModel {
     /// # Shapes
     /// - `x_t`: `[chunk, max_action_dim]` → `[chunk, expert_width]`
     pub fn embed_suffix(&self, x_t: &Tensor<2>, t: f32) -> Result<Tensor<2>> {
-        let a = &self.arch;
-        if x_t.dims() != [a.chunk_size, a.max_action_dim] {
-            return Err(shape_err(
-                "x_t",
-                [a.chunk_size, a.max_action_dim],
-                x_t.dims(),
-            ));
-        }
         let time = self.time_embedding(t)?.cast(self.dtype);
+        self.embed_suffix_timed(x_t, time)
+    }
+
+    /// [`SmolVlaModel::embed_suffix`] with the time embedding already made (`[1,
+    /// expert_width]` in the compute dtype, [`StepConstants::time`]).
+    fn embed_suffix_timed(&self, x_t: &Tensor<2>, time: Tensor<2>) -> Result<Tensor<2>> {
+        check_x_t(x_t, self.arch.chunk_size, self.arch.max_action_dim)?;
         Ok(self
             .head
             .embed_suffix(x_t.clone().cast(self.dtype), time, None)
@@ -227,18 +226,7 @@ impl SmolVlaModel {
         if cross.layers.len() != n {
             return Err(shape_err("cross K/V layers", n, cross.layers.len()));
         }
-        let a = &self.arch;
-        if x_t.dims() != [a.chunk_size, a.max_action_dim] {
-            return Err(shape_err(
-                "x_t",
-                [a.chunk_size, a.max_action_dim],
-                x_t.dims(),
-            ));
-        }
-        let mut x = self
-            .head
-            .embed_suffix(x_t.clone().cast(self.dtype), c.time.clone(), None)
-            .embs;
+        let mut x = self.embed_suffix_timed(x_t, c.time.clone())?;
         let chunk = self.arch.chunk_size;
         let (cos, sin) = (&c.cos, &c.sin);
         let (cos0, sin0) = c.rebased.as_ref().ok_or_else(|| {
