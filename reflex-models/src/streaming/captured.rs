@@ -121,7 +121,8 @@ impl CapturedLoop {
         // - Liveness: the recorded closure owns every buffer it reads besides its intermediates
         //   (pinned by cubecl for the graph's life): the model `Arc` (weights), the state
         //   `Arc<Mutex<State>>` (the cache's merged buffers, which `LoopKey::relocations`
-        //   guarantees are the recorded ones) and `inputs`; `self.graph` owns the output.
+        //   guarantees are the recorded ones), the loop plan (mask, time embeddings, RoPE
+        //   tables, chunk constants) and `inputs`; `self.graph` owns the output.
         // - No concurrent use: replays run under the policy's act lock; the only other writer,
         //   `observe`, writes the ring, which the loop does not touch (the merge, outside the
         //   graph, reads it).
