@@ -29,6 +29,7 @@
 //! | [`gated_residual`] | one elementwise kernel `x + y·gate`, gate one row per batch or one for all | reflex-models' `gated_residual` |
 //! | [`rope`] | rotate-half RoPE in one kernel, reading strided head views | reflex-cache `apply_rotate_half` |
 //! | [`merge_gather`] | ring rows → merged buffer in logical order, keys rotated, values copied, in place, one kernel per layer for K and V | reflex-cache's merge (slice, rotate, `slice_assign` per run) |
+//! | [`matmul`] | burn-cubecl's matmul with an explicit [`GemmStrategy`]: autotuned (what `Tensor::matmul` runs in a `cuda` build) or cubek's default strategy, for the GEMM A/B of `kernel-bench` | `x.matmul(w)` |
 //! | [`dynamic_attention`] | flash decoding: one cube per (key split, query token, KV head), one plane per query head of the group, f32 scores/online softmax/`P·V`, combine kernel over splits | reflex-models' `attention` |
 //!
 //! ## Tolerances (GPU self-test, `‖got − want‖₂ / ‖want‖₂`)
