@@ -4,7 +4,7 @@ use burn::prelude::*;
 
 use crate::error::{check_device, check_dims, check_epsilon, check_float};
 #[cfg(feature = "cuda")]
-use crate::reference::norm::batch_shape;
+use crate::reference::norm::split_modulation;
 use crate::{KernelError, reference};
 
 /// RMSNorm over the last axis with f32 statistics, output in `x`'s dtype: Gemma's
@@ -158,12 +158,7 @@ pub fn fused_adaptive_norm<const R: usize>(
     {
         let dtype = x.dtype();
         let m = crate::cube::modulation(cond.cast(weight.dtype()), weight, bias);
-        let scale = m.clone().narrow(1, 0, d);
-        let shift = m.clone().narrow(1, d, d);
-        let gate = m
-            .narrow(1, 2 * d, d)
-            .reshape(batch_shape::<R>(cb, d))
-            .cast(dtype);
+        let (scale, shift, gate) = split_modulation::<R>(m, dtype);
         return Ok((crate::cube::adaptive_norm(x, scale, shift, epsilon), gate));
     }
     Ok(reference::fused_adaptive_norm(

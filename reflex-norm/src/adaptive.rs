@@ -7,7 +7,7 @@ use burn::tensor::DType;
 
 use crate::NormError;
 use crate::rms::check_epsilon;
-use crate::stats::{check_last_dim, rms_normalize_f32};
+use crate::stats::{batch_shape, check_last_dim, rms_normalize_f32};
 
 /// Configuration of an [`AdaptiveRmsNorm`].
 #[derive(Config, Debug)]
@@ -171,9 +171,7 @@ impl AdaptiveRmsNorm {
         }
         let dtype = x.dtype();
         let [scale, shift, gate] = self.modulation(cond)?;
-        let mut bshape = [1usize; R];
-        bshape[0] = cb;
-        bshape[R - 1] = d;
+        let bshape = batch_shape::<R>(cb, d);
         let scale = scale.cast(DType::F32).reshape(bshape);
         let shift = shift.cast(DType::F32).reshape(bshape);
         let gate = gate.reshape(bshape).cast(dtype);

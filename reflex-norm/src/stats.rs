@@ -15,9 +15,22 @@ use burn::tensor::DType;
 /// - `x`: `[..., D]` (rank ≥ 1)
 /// - output: same as `x`, dtype f32
 pub fn rms_normalize_f32<const R: usize>(x: Tensor<R>, epsilon: f64) -> Tensor<R> {
-    let x = x.cast(DType::F32);
+    rms_normalize_in_dtype(x.cast(DType::F32), epsilon)
+}
+
+/// `x · 1/sqrt(mean(x²) + eps)` over the last axis in `x`'s own dtype: the op order every norm
+/// here shares ([`rms_normalize_f32`] runs it after the f32 cast, the study's norms without).
+pub(crate) fn rms_normalize_in_dtype<const R: usize>(x: Tensor<R>, epsilon: f64) -> Tensor<R> {
     let var = x.clone().square().mean_dim(R - 1);
     x * (var + epsilon).sqrt().recip()
+}
+
+/// The `[cb, 1, …, 1, D]` broadcast shape of a per-batch modulation row for an `x` of rank `R`.
+pub(crate) fn batch_shape<const R: usize>(cb: usize, d: usize) -> [usize; R] {
+    let mut s = [1usize; R];
+    s[0] = cb;
+    s[R - 1] = d;
+    s
 }
 
 /// Checks that `x` has rank ≥ 1 and last axis `d_model`.

@@ -17,6 +17,8 @@
 use burn::prelude::*;
 use burn::tensor::module::linear;
 
+use crate::stats::{batch_shape, rms_normalize_in_dtype};
+
 /// `x · 1/sqrt(mean(x²) + eps)` over the last axis, every op in `x`'s dtype.
 ///
 /// For studies only: loses precision; use
@@ -25,8 +27,7 @@ use burn::tensor::module::linear;
 /// # Shapes
 /// - `x`: `[..., D]` (rank ≥ 1) → same, same dtype
 pub fn rms_normalize_activation_dtype<const R: usize>(x: Tensor<R>, epsilon: f64) -> Tensor<R> {
-    let var = x.clone().square().mean_dim(R - 1);
-    x * (var + epsilon).sqrt().recip()
+    rms_normalize_in_dtype(x, epsilon)
 }
 
 /// Gemma (`unit_offset`): `x · rsqrt(mean(x²) + eps) · (1 + w)`; Llama: `… · w`; every op in
@@ -104,13 +105,6 @@ pub fn fused_adaptive_norm_activation_dtype<const R: usize>(
         adaptive_norm_activation_dtype(x, scale, shift, epsilon),
         gate,
     )
-}
-
-fn batch_shape<const R: usize>(cb: usize, d: usize) -> [usize; R] {
-    let mut s = [1usize; R];
-    s[0] = cb;
-    s[R - 1] = d;
-    s
 }
 
 #[cfg(test)]

@@ -82,12 +82,23 @@ pub fn fused_adaptive_norm<const R: usize>(
 ) -> (Tensor<R>, Tensor<R>) {
     let dtype = x.dtype();
     let cond = cond.cast(weight.dtype());
-    let m = linear(cond, weight, bias);
+    let (scale, shift, gate) = split_modulation::<R>(linear(cond, weight, bias), dtype);
+    (adaptive_norm(x, scale, shift, epsilon), gate)
+}
+
+/// The modulation `m` `[B or 1, 3·D]` as `(scale, shift, gate)`: scale and shift `[B or 1, D]`
+/// views, the gate shaped `[B or 1, 1, …, 1, D]` (rank `R`) in `dtype`.
+pub(crate) fn split_modulation<const R: usize>(
+    m: Tensor<2>,
+    dtype: DType,
+) -> (Tensor<2>, Tensor<2>, Tensor<R>) {
     let [cb, d3] = m.dims();
     let d = d3 / 3;
     let scale = m.clone().narrow(1, 0, d);
     let shift = m.clone().narrow(1, d, d);
-    let gate = m.narrow(1, 2 * d, d);
-    let gate = gate.reshape(batch_shape::<R>(cb, d)).cast(dtype);
-    (adaptive_norm(x, scale, shift, epsilon), gate)
+    let gate = m
+        .narrow(1, 2 * d, d)
+        .reshape(batch_shape::<R>(cb, d))
+        .cast(dtype);
+    (scale, shift, gate)
 }

@@ -334,7 +334,9 @@ impl AttentionProj {
             shape[R] = self.head_dim;
             x.reshape(shape)
         };
-        if let Some(Ok(qkv)) = self.packed_qkv.as_ref().map(|p| p.forward(h.clone())) {
+        if let Some(p) = &self.packed_qkv
+            && let Ok(qkv) = p.forward(h.clone())
+        {
             return qkv;
         }
         (
