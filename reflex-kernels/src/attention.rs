@@ -65,7 +65,9 @@ pub fn dynamic_attention(
     }
     #[cfg(feature = "cuda")]
     if crate::switch::use_kernel(&q)
-        && crate::cube::attention_supported(&q)
+        && (crate::cube::attention_supported(&q)
+            || (crate::cube::is_cuda(&device)
+                && crate::tc_plan::attention_tensor_cores(q.dtype(), hd)))
         && masked.is_none_or(|m| m.dims()[1] == 1)
     {
         return Ok(crate::cube::attention(q, k, v, masked));

@@ -14,6 +14,16 @@ fn rows_cols<const R: usize>(dims: &[usize; R]) -> (usize, usize) {
     (rows, cols)
 }
 
+/// Whether a cubecl device runs CUDA (the hand-written tensor-core kernels are CUDA C++; cubecl's
+/// CPU runtime, in local checks, cannot load them).
+pub(crate) fn is_cuda(device: &Device) -> bool {
+    match device.as_dispatch() {
+        DispatchDevice::Cube(d) => d.client().name() == "cuda",
+        #[allow(unreachable_patterns)]
+        _ => false,
+    }
+}
+
 /// The plane (warp) width of a cubecl tensor's device.
 fn plane_of(device: &Device) -> usize {
     match device.as_dispatch() {
@@ -144,6 +154,14 @@ pub(crate) fn merge_gather(
 pub(crate) fn matmul(x: Tensor<2>, w: Tensor<2>, tuned: bool) -> Tensor<2> {
     let y = <Dispatch as FusedOps>::matmul(x.into_dispatch(), w.into_dispatch(), tuned);
     Tensor::from_dispatch(y)
+}
+
+pub(crate) fn linear(x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
+    let (x, w) = (x.into_dispatch(), w.into_dispatch());
+    Tensor::from_dispatch(match bias {
+        Some(b) => <Dispatch as FusedOps>::linear_bias(x, w, b.into_dispatch()),
+        None => <Dispatch as FusedOps>::linear(x, w),
+    })
 }
 
 /// Whether the attention kernel handles `q`'s head dim on its device.

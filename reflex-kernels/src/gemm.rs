@@ -1,19 +1,24 @@
-//! The projection GEMM with an explicit cubecl strategy: the A/B the GEMM benchmark needs.
+//! The projection GEMM: [`linear`], what the models call for every `Linear`, and [`matmul`]
+//! with an explicit strategy, the A/B the GEMM benchmark needs.
 //!
-//! The models call `Tensor::matmul` (burn's `Linear`), which in a `cuda` build runs burn's
-//! autotuned cubecl matmul. Without burn's `autotune` feature, burn-cubecl runs cubek's default
-//! strategy on every shape, which measured 4-15× slower than cuBLAS on our projection shapes
-//! (`bench/gpu/RESULTS.md` §0); this crate's `cuda` feature turns autotune on. [`matmul`] runs
-//! either one on purpose, so `kernel-bench` can put both side by side.
+//! On CUDA with bf16/f16 operands both run the tensor-core GEMM (`kernels/gemm_tc.cu`:
+//! mma.sync with a cp.async pipeline, split-K for the expert's few rows, the bias added before
+//! the one rounding). burn's autotuned cubecl matmul measured 2.3-8.9× cuBLAS's time on our
+//! projection shapes (`bench/gpu/RESULTS.md` §0b); cubek's default strategy, what burn runs
+//! without its `autotune` feature, 1.5-2.5× slower again.
 
+use burn::nn::Linear;
 use burn::prelude::*;
 
 use crate::KernelError;
 use crate::error::{check_device, check_float};
 
-/// Which cubecl matmul runs a [`matmul`] on a CUDA tensor.
+/// Which GEMM runs a [`matmul`] on a CUDA tensor.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GemmStrategy {
+    /// This crate's tensor-core GEMM (bf16/f16 with `K` and `N` multiples of 8; burn's
+    /// autotuned matmul otherwise).
+    TensorCore,
     /// burn's autotuned matmul (what `Tensor::matmul` runs in a `cuda` build).
     Autotuned,
     /// cubek's default strategy on every shape (what burn runs without its `autotune` feature).
@@ -22,7 +27,7 @@ pub enum GemmStrategy {
 
 /// `x·w`, `[M, K]·[K, N] → [M, N]`, in `x`'s dtype.
 ///
-/// CUDA (fused kernels enabled): burn-cubecl's matmul with `strategy`.
+/// CUDA (fused kernels enabled): `strategy`.
 /// Elsewhere: `x.matmul(w)` (the strategy does not apply).
 ///
 /// # Shapes
@@ -55,14 +60,68 @@ pub fn matmul(
     }
     #[cfg(feature = "cuda")]
     if crate::switch::use_kernel(&x) {
-        return Ok(crate::cube::matmul(
-            x,
-            w,
-            strategy == GemmStrategy::Autotuned,
-        ));
+        return Ok(match strategy {
+            GemmStrategy::TensorCore if tensor_core_fits(&x, &w, None) => {
+                crate::cube::linear(x, w, None)
+            }
+            GemmStrategy::Default => crate::cube::matmul(x, w, false),
+            _ => crate::cube::matmul(x, w, true),
+        });
     }
     let _ = strategy;
     Ok(x.matmul(w))
+}
+
+/// `lin.forward(x)`, the models' every projection.
+///
+/// CUDA (fused kernels and [`crate::set_tensor_cores`] on, bf16/f16, `K` and `N`
+/// multiples of 8): the tensor-core GEMM with the bias fused, `x`'s leading dims flattened to
+/// rows. Elsewhere: `lin.forward(x)`, so CPU results are bitwise burn's.
+///
+/// # Shapes
+/// - `x`: `[..., K]` → `[..., N]` for a weight `[K, N]`
+pub fn linear<const R: usize>(lin: &Linear, x: Tensor<R>) -> Tensor<R> {
+    #[cfg(feature = "cuda")]
+    {
+        let w = lin.weight.val();
+        let bias = lin.bias.as_ref().map(|b| b.val());
+        if crate::switch::tensor_cores_enabled()
+            && crate::switch::use_kernel(&x)
+            && tensor_core_fits(&x, &w, bias.as_ref())
+        {
+            let dims = x.dims();
+            let k = dims[R - 1];
+            let rows = dims[..R - 1].iter().product::<usize>();
+            let n = w.dims()[1];
+            let y = crate::cube::linear(x.reshape([rows, k]), w, bias);
+            let mut out = dims;
+            out[R - 1] = n;
+            return y.reshape(out);
+        }
+    }
+    lin.forward(x)
+}
+
+/// Whether the tensor-core GEMM takes `x·w (+ bias)`: one 16-bit dtype for all, same device,
+/// matching inner dims, `K` and `N` multiples of 8 (16-byte row copies).
+#[cfg(feature = "cuda")]
+fn tensor_core_fits<const R: usize>(
+    x: &Tensor<R>,
+    w: &Tensor<2>,
+    bias: Option<&Tensor<1>>,
+) -> bool {
+    use burn::tensor::DType;
+    let dt = x.dtype();
+    let [k, n] = w.dims();
+    matches!(dt, DType::BF16 | DType::F16)
+        && w.dtype() == dt
+        && bias.is_none_or(|b| b.dtype() == dt && b.dims() == [n])
+        && x.dims()[R - 1] == k
+        && k.is_multiple_of(8)
+        && n.is_multiple_of(8)
+        && x.dims().iter().all(|&d| d > 0)
+        && w.device() == x.device()
+        && crate::cube::is_cuda(&x.device())
 }
 
 #[cfg(test)]
@@ -78,8 +137,27 @@ mod tests {
             let x = tensor(&xv, [5, 7], &device);
             let w = tensor(&wv, [7, 3], &device);
             let want = bits(x.clone().matmul(w.clone()));
-            for s in [GemmStrategy::Autotuned, GemmStrategy::Default] {
+            for s in [
+                GemmStrategy::TensorCore,
+                GemmStrategy::Autotuned,
+                GemmStrategy::Default,
+            ] {
                 assert_eq!(bits(matmul(x.clone(), w.clone(), s).unwrap()), want);
+            }
+        }
+    }
+
+    #[test]
+    fn linear_on_cpu_is_burns_linear_bitwise() {
+        use burn::nn::LinearConfig;
+        let xv: Vec<f32> = (0..2 * 5 * 16).map(|i| (i as f32 * 0.37).sin()).collect();
+        for device in devices() {
+            for bias in [false, true] {
+                let lin = LinearConfig::new(16, 8).with_bias(bias).init(&device);
+                let x = tensor(&xv, [2, 5, 16], &device);
+                let y = linear(&lin, x.clone());
+                assert_eq!(y.dims(), [2, 5, 8]);
+                assert_eq!(bits(y), bits(lin.forward(x)));
             }
         }
     }

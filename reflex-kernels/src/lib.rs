@@ -29,8 +29,9 @@
 //! | [`gated_residual`] | one elementwise kernel `x + y·gate`, gate one row per batch or one for all | reflex-models' `gated_residual` |
 //! | [`rope`] | rotate-half RoPE in one kernel, reading strided head views | reflex-cache `apply_rotate_half` |
 //! | [`merge_gather`] | ring rows → merged buffer in logical order, keys rotated, values copied, in place, one kernel per layer for K and V | reflex-cache's merge (slice, rotate, `slice_assign` per run) |
-//! | [`matmul`] | burn-cubecl's matmul with an explicit [`GemmStrategy`]: autotuned (what `Tensor::matmul` runs in a `cuda` build) or cubek's default strategy, for the GEMM A/B of `kernel-bench` | `x.matmul(w)` |
-//! | [`dynamic_attention`] | flash decoding: one cube per (key split, query token, KV head), one plane per query head of the group, f32 scores/online softmax/`P·V`, combine kernel over splits | reflex-models' `attention` |
+//! | [`linear`] | the tensor-core GEMM for bf16/f16 (hand-written CUDA C++ `kernels/gemm_tc.cu` compiled by NVRTC through cubecl: mma.sync m16n8k16, ldmatrix, a 3-stage cp.async pipeline, swizzled shared memory; split-K plus a reduce kernel when the output tiles do not cover the device; bias fused before the one rounding); burn's `Linear` otherwise | burn's `Linear` |
+//! | [`matmul`] | `x·w` with an explicit [`GemmStrategy`]: the tensor-core GEMM, burn's autotuned matmul or cubek's default strategy, for the GEMM A/B of `kernel-bench` | `x.matmul(w)` |
+//! | [`dynamic_attention`] | bf16/f16: tensor-core flash decoding (`kernels/attention_tc.cu`: a KV head's (token, head) rows as one mma problem, 64 rows × one key split per CTA, f32 online softmax, head dims padded to a multiple of 64); f32: FFMA flash decoding, one cube per (key split, query token, KV head), one plane per query head; a combine kernel over splits | reflex-models' `attention` |
 //!
 //! ## Tolerances (GPU self-test, `‖got − want‖₂ / ‖want‖₂`)
 //!
@@ -47,7 +48,7 @@
 //! | `rms_norm` `[816, 2048]` | 6.7 MB | 2.2 µs | a few µs; the separate ops re-read the row ~5× in f32 |
 //! | `glu` `[560, 16384]` | 55 MB | 18 µs | near the floor; the ops write four f32 intermediates |
 //! | `merge_gather` 4×560 rows | 4.6 MB | 1.5 µs | one launch per layer vs per run (2 here): slice, 8 RoPE ops, 2 assigns |
-//! | `dynamic_attention` 5651 keys | 5.8 MB, 2.4 GFLOP | 3 µs (tensor cores), 36 µs (FFMA) | FFMA-bound (no tensor cores yet): ~2-3× the FFMA floor |
+//! | `dynamic_attention` 5651 keys | 5.8 MB, 2.4 GFLOP | 3 µs (tensor cores), 36 µs (FFMA) | bf16: the mma kernel; f32: FFMA-bound, ~2-3× the FFMA floor |
 //!
 //! ## Measured (H100 80GB HBM3, 2026-12-12, bf16; `bench/gpu/RESULTS.md` has the full table)
 //!
@@ -62,6 +63,10 @@
 //! | `rope` | q `[51, 8, 256]` view | 20.4 | 121.4 | 104.8 |
 //! | `merge_gather` | 4×560 rows, 2 runs | 27.0 | 301.7 | 156.8 |
 //! | `dynamic_attention` | 51 queries × 5651 keys | 355.7 | 2189.6 | 309.2 (593.9) |
+//!
+//! bf16 `dynamic_attention` now runs the tensor-core kernel: 60.8 µs at 5651 keys and 36.4 µs at
+//! 611 against 422.0 and 63.7 µs for the FFMA kernel (H100, 2026-12-13, same call;
+//! `bench/gpu/RESULTS.md` §0).
 //!
 //! The small kernels sit at a ~20 µs host floor (the memory traffic is well under 1 µs): what
 //! is left to win there is launch count, i.e. graph capture. Wired into the models (norms, GLU,
@@ -81,6 +86,7 @@ pub mod reference;
 mod residual;
 mod rope;
 mod switch;
+pub mod tc_plan;
 #[cfg(test)]
 mod test_util;
 
@@ -95,11 +101,14 @@ pub mod ops;
 
 pub use attention::dynamic_attention;
 pub use error::KernelError;
-pub use gemm::{GemmStrategy, matmul};
+pub use gemm::{GemmStrategy, linear, matmul};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
 pub use merge::{GatherPlan, GatherRun, merge_gather};
 pub use norm::{adaptive_norm, fused_adaptive_norm, rms_norm};
 pub use packed::{GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, SeparateQkv};
 pub use residual::gated_residual;
 pub use rope::rope;
-pub use switch::{fused_enabled, is_kernel_device, poison_outputs, set_fused};
+pub use switch::{
+    fused_enabled, is_kernel_device, poison_outputs, set_fused, set_tensor_cores,
+    tensor_cores_enabled,
+};

@@ -86,6 +86,17 @@ pub trait FusedOps: Backend {
     /// (`tuned`) or with cubek's default strategy.
     fn matmul(x: FloatTensor<Self>, w: FloatTensor<Self>, tuned: bool) -> FloatTensor<Self>;
 
+    /// Tensor-core GEMM `x·w`: `x` `[M, K]`, `w` `[K, N]`, both bf16 or both f16, `K` and `N`
+    /// multiples of 8 (the caller checks) → `[M, N]`; f32 accumulation, one rounding at the end.
+    fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// [`FusedOps::linear`] plus a bias `[N]` (same dtype), added before the rounding.
+    fn linear_bias(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self>;
+
     /// Attention over every key: `q` `[B, Tq, H, hd]`, `k`/`v` `[B, Tk, KV, hd]`, scale
     /// `hd^-0.5` → `[B, Tq, H, hd]`.
     fn attention(

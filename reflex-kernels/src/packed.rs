@@ -189,12 +189,12 @@ impl PackedQkv {
         crate::error::check_last("h", &h, d_in)?;
         Ok(match &self.weights {
             QkvWeights::Separate(s) => (
-                split_heads(s.q.forward(h.clone()), h_, hd),
-                split_heads(s.k.forward(h.clone()), kvh, hd),
-                split_heads(s.v.forward(h), kvh, hd),
+                split_heads(crate::linear(&s.q, h.clone()), h_, hd),
+                split_heads(crate::linear(&s.k, h.clone()), kvh, hd),
+                split_heads(crate::linear(&s.v, h), kvh, hd),
             ),
             QkvWeights::Packed(l) => {
-                let all: Tensor<R1> = split_heads(l.forward(h), h_ + 2 * kvh, hd);
+                let all: Tensor<R1> = split_heads(crate::linear(l, h), h_ + 2 * kvh, hd);
                 (
                     all.clone().narrow(R - 1, 0, h_),
                     all.clone().narrow(R - 1, h_, kvh),
@@ -292,14 +292,14 @@ impl PackedGateUp {
         match &self.weights {
             GateUpWeights::Separate(s) => {
                 crate::error::check_last("h", &h, s.gate.weight.dims()[0])?;
-                let g = s.gate.forward(h.clone());
-                glu(g, s.up.forward(h), self.activation)
+                let g = crate::linear(&s.gate, h.clone());
+                glu(g, crate::linear(&s.up, h), self.activation)
             }
             GateUpWeights::Packed(l) => {
                 let [d_in, m2] = l.weight.dims();
                 crate::error::check_last("h", &h, d_in)?;
                 let m = m2 / 2;
-                let both = l.forward(h);
+                let both = crate::linear(l, h);
                 glu(
                     both.clone().narrow(R - 1, 0, m),
                     both.narrow(R - 1, m, m),

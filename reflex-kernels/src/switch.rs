@@ -8,6 +8,7 @@ use burn::tensor::DType;
 
 static FUSED: AtomicBool = AtomicBool::new(true);
 static POISON: AtomicBool = AtomicBool::new(false);
+static TENSOR_CORES: AtomicBool = AtomicBool::new(true);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
 /// runs its [`reference`](crate::reference) on every device: an A/B switch for model-level
@@ -19,6 +20,19 @@ pub fn set_fused(enabled: bool) {
 /// Whether the fused kernels are enabled (see [`set_fused`]).
 pub fn fused_enabled() -> bool {
     FUSED.load(Ordering::Relaxed)
+}
+
+/// Whether the hand-written tensor-core kernels run on CUDA in bf16/f16 (on by default; with
+/// fused kernels off they never do): [`crate::linear`]'s GEMM and [`crate::dynamic_attention`]'s
+/// mma kernel. Off, projections run burn's `Linear` (burn's autotuned matmul) and attention the
+/// FFMA flash-decoding kernel: the end-to-end A/B of both.
+pub fn set_tensor_cores(enabled: bool) {
+    TENSOR_CORES.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the tensor-core kernels may run (see [`set_tensor_cores`]).
+pub fn tensor_cores_enabled() -> bool {
+    TENSOR_CORES.load(Ordering::Relaxed)
 }
 
 /// Self-test aid: while on, every output a kernel allocates is filled with NaN before the

@@ -17,8 +17,9 @@ use cubecl::ir::ElemType;
 use crate::GluActivation;
 use crate::kernels::attention::AttentionShape;
 use crate::kernels::norm::{MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, RowNorm};
-use crate::kernels::{elementwise, gemv, merge, pick_vector, poison};
+use crate::kernels::{attention_tc, elementwise, gemm_tc, gemv, merge, pick_vector, poison};
 use crate::ops::FusedOps;
+use crate::tc_plan::{TcAttentionPlan, TcGemmPlan};
 
 /// Storage type of a tensor's dtype.
 fn elem(t: &CubeTensor) -> ElemType {
@@ -37,6 +38,18 @@ fn inner_unit(t: CubeTensor) -> CubeTensor {
     let d = t.meta.shape();
     let n = d.num_dims();
     if n == 0 || s[n - 1] == 1 || d[n - 1] == 1 {
+        t
+    } else {
+        into_contiguous(t)
+    }
+}
+
+/// `t` (rank 2) as rows the tensor-core GEMM reads: inner stride 1, a row stride and byte
+/// offset that keep every row 16-byte aligned; a contiguous copy otherwise.
+fn row_major_16b(t: CubeTensor) -> CubeTensor {
+    let t = inner_unit(t);
+    let (_, _, stride) = rows_of(&t);
+    if stride.is_multiple_of(8) && offset_elems(&t).is_multiple_of(8) {
         t
     } else {
         into_contiguous(t)
@@ -198,6 +211,18 @@ impl FusedOps for CubeBackend {
         matmul::matmul(x, w, None, strategy, dtype).expect("cubek matmul launch")
     }
 
+    fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self> {
+        linear(x, w, None)
+    }
+
+    fn linear_bias(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        linear(x, w, Some(bias))
+    }
+
     fn attention(
         q: FloatTensor<Self>,
         k: FloatTensor<Self>,
@@ -346,6 +371,45 @@ impl FusedOps for CubeBackend {
     }
 }
 
+/// The tensor-core GEMM on cubecl tensors: operands made to fit ([`row_major_16b`]), the plan for
+/// the device, an f32 workspace when K is split, the launch.
+fn linear(x: CubeTensor, w: CubeTensor, bias: Option<CubeTensor>) -> CubeTensor {
+    let x = row_major_16b(x);
+    let w = row_major_16b(w);
+    let bias = bias.map(into_contiguous);
+    let (m, k, lda) = rows_of(&x);
+    let (_, n, ldb) = rows_of(&w);
+    let client = x.client.clone();
+    let sms = client
+        .properties()
+        .hardware
+        .num_streaming_multiprocessors
+        .unwrap_or(132) as usize;
+    let f16 = x.dtype == DType::F16;
+    let plan = TcGemmPlan::new([m, n, k], lda, ldb, bias.is_some(), f16, sms)
+        .expect("linear: K and N are multiples of 8 and the layouts were made to fit");
+    let out = empty_like(&x, vec![m, n], x.dtype);
+    // Fully written by the splits: no poison needed.
+    let workspace = (plan.splits > 1).then(|| {
+        empty_device_contiguous_dtype(
+            client.clone(),
+            x.device.clone(),
+            vec![plan.splits, m, n].into(),
+            DType::F32,
+        )
+    });
+    gemm_tc::launch_tc_gemm(
+        &client,
+        &plan,
+        x.handle.clone(),
+        w.handle.clone(),
+        bias.map(|b| b.handle),
+        out.handle.clone(),
+        workspace.map(|ws| ws.handle),
+    );
+    out
+}
+
 fn modulation(cond: CubeTensor, weight: CubeTensor, bias: Option<CubeTensor>) -> CubeTensor {
     let cond = into_contiguous(cond);
     let weight = into_contiguous(weight);
@@ -416,9 +480,21 @@ fn attention(
     v: CubeTensor,
     masked: Option<CubeTensor>,
 ) -> CubeTensor {
-    let q = inner_unit(q);
-    let k = inner_unit(k);
-    let v = inner_unit(v);
+    let tensor_cores = q.client.name() == "cuda"
+        && crate::tc_plan::attention_tensor_cores(q.dtype, q.meta.shape()[3]);
+    // The tensor-core kernel reads 16-byte head rows: copy a view whose layout breaks them.
+    let fit = |t: CubeTensor| {
+        let t = inner_unit(t);
+        let s = t.meta.strides();
+        let aligned =
+            s[..3].iter().all(|s| s.is_multiple_of(8)) && offset_elems(&t).is_multiple_of(8);
+        if tensor_cores && !aligned {
+            into_contiguous(t)
+        } else {
+            t
+        }
+    };
+    let (q, k, v) = (fit(q), fit(k), fit(v));
     let qd = q.meta.shape().clone();
     let kd = k.meta.shape().clone();
     let (b, tq, h, hd) = (qd[0], qd[1], qd[2], qd[3]);
@@ -430,6 +506,54 @@ fn attention(
         [st(0), st(1), st(2)]
     };
     let (qs, ks, vs) = (strides3(&q), strides3(&k), strides3(&v));
+    let mask = masked.map(into_contiguous);
+    let mask_batch_stride = match &mask {
+        Some(a) if a.meta.shape()[0] > 1 => tq * tk,
+        _ => 0,
+    };
+    let sms = q
+        .client
+        .properties()
+        .hardware
+        .num_streaming_multiprocessors
+        .unwrap_or(132) as usize;
+    let mask_ty = mask.as_ref().map(|a| {
+        let ty = if a.dtype.size() == 1 {
+            "unsigned char"
+        } else {
+            "unsigned int"
+        };
+        (ty, mask_batch_stride)
+    });
+    if tensor_cores
+        && let Some(plan) = TcAttentionPlan::new(
+            [b, tq, tk, h, kvh, hd],
+            [qs, ks, vs],
+            mask_ty,
+            q.dtype == DType::F16,
+            sms,
+        )
+    {
+        let out = empty_like(&q, vec![b, tq, h, hd], q.dtype);
+        let partials = (plan.splits > 1).then(|| {
+            empty_device_contiguous_dtype(
+                q.client.clone(),
+                q.device.clone(),
+                vec![plan.partial_len()].into(),
+                DType::F32,
+            )
+            .handle
+        });
+        attention_tc::launch_tc_attention(
+            &q.client.clone(),
+            &plan,
+            [q.handle.clone(), k.handle.clone(), v.handle.clone()],
+            mask.map(|a| a.handle),
+            out.handle.clone(),
+            partials,
+        );
+        return out;
+    }
     let plane = q.client.properties().hardware.plane_size_max.max(1) as usize;
     let mut m: Vec<usize> = vec![
         hd / plane,
@@ -441,11 +565,6 @@ fn attention(
     m.extend(ks);
     m.extend(vs);
     let vector = pick_vector(q.dtype.size(), &m);
-    let mask = masked.map(into_contiguous);
-    let mask_batch_stride = match &mask {
-        Some(a) if a.meta.shape()[0] > 1 => tq * tk,
-        _ => 0,
-    };
     let shape = AttentionShape {
         batch: b,
         tq,

@@ -7,9 +7,9 @@
 //! wall time over `iters`, the reported figure the median sample. Host launch overhead is part
 //! of every figure (this is what a non-captured loop pays).
 //!
-//! GEMM rows (`gemm`): burn's matmul on the projections' exact shapes (SigLIP and the VLM at
-//! prefill, the expert in the loop), `M×K · K×N`: the first column is the autotuned matmul the
-//! models run, the second cubek's default strategy (burn without `autotune`); `kernels_torch.py`
+//! GEMM rows (`gemm`, `gemm_tc`): the projections' exact shapes (SigLIP and the VLM at
+//! prefill, the expert in the loop), `M×K · K×N`: the tensor-core GEMM the models run, burn's
+//! autotuned matmul and cubek's default strategy (burn without `autotune`); `kernels_torch.py`
 //! times `torch.matmul` (cuBLAS) on the same shapes.
 //!
 //! Usage: `kernel-bench [--json PATH] [--md PATH] [--reps N] [--iters N] [--only gemm|kernels]`
@@ -102,25 +102,29 @@ impl Bench {
         )
     }
 
-    /// burn's matmul at every projection shape of one Pi0 chunk (`GEMM_SHAPES`): autotuned
-    /// (what the models run) against cubek's default strategy (what burn runs untuned).
+    /// Every projection shape of one Pi0 chunk (`GEMM_SHAPES`): the tensor-core GEMM (what the
+    /// models run), burn's autotuned matmul (what they ran before) and cubek's default
+    /// strategy (burn untuned).
     fn gemm(&mut self, dtype: DType) {
         for &(what, m, k, n) in GEMM_SHAPES {
             let x = self.t([m, k], 1.0, dtype);
             let w = self.t([k, n], 0.03, dtype);
             let run = |s| reflex_kernels::matmul(x.clone(), w.clone(), s).unwrap();
+            let tc = self.time(|| run(GemmStrategy::TensorCore));
             let tuned = self.time(|| run(GemmStrategy::Autotuned));
             let default = self.time(|| run(GemmStrategy::Default));
             let shape = format!("{what} {m}×{k}·{k}×{n}");
-            let tflops = 2.0 * (m * k * n) as f64 / tuned / 1e6;
+            let tflops = |us: f64| 2.0 * (m * k * n) as f64 / us / 1e6;
             println!(
-                "  {:<18} {shape:<30} {:<5} autotuned {tuned:>9.1} µs ({tflops:.1} TFLOP/s)   default {default:>9.1} µs   ×{:.2}",
+                "  {:<18} {shape:<30} {:<5} tensor-core {tc:>8.1} µs ({:.1} TFLOP/s)   autotuned {tuned:>8.1} µs ({:.1})   default {default:>8.1} µs",
                 "gemm",
                 dtype_name(dtype),
-                default / tuned
+                tflops(tc),
+                tflops(tuned),
             );
             self.rows
-                .push(("gemm".into(), shape, dtype, tuned, default));
+                .push(("gemm".into(), shape.clone(), dtype, tuned, default));
+            self.rows.push(("gemm_tc".into(), shape, dtype, tc, tuned));
         }
     }
 
@@ -257,6 +261,26 @@ impl Bench {
                 },
                 || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
             );
+            if dtype != DType::F32 {
+                // The FFMA flash-decoding kernel the tensor-core one replaces, same inputs.
+                self.pair(
+                    "attention_ffma",
+                    format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] × {tk} keys"),
+                    dtype,
+                    || {
+                        reflex_kernels::set_tensor_cores(false);
+                        let y = reflex_kernels::dynamic_attention(
+                            q.clone(),
+                            k.clone(),
+                            v.clone(),
+                            Some(&mask),
+                        );
+                        reflex_kernels::set_tensor_cores(true);
+                        y.unwrap()
+                    },
+                    || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
+                );
+            }
         }
         let lin = |b: &mut Self, i: usize, o: usize| Linear {
             weight: Param::from_tensor(b.t([i, o], 0.03, dtype)),

@@ -9,7 +9,7 @@
 //!
 //! Usage: `kernel-selftest [--seed N] [--json PATH] [--quick] [--only GROUP] [--dtype f32|bf16]
 //! [--device cuda|cpu]` (groups: rms_norm, adaptive, glu, residual, rope, merge, attention,
-//! packed; `--quick` drops the largest shapes; `--device cpu`, with the `cubecl-cpu` feature,
+//! packed, gemm; `--quick` drops the largest shapes; `--device cpu`, with the `cubecl-cpu` feature,
 //! runs everything on cubecl's CPU runtime through burn's cubecl backend)
 
 mod shared;
@@ -472,7 +472,8 @@ impl Suite {
     fn attention(&mut self, dtype: DType) {
         let mut frames = vec![1usize, 4, 10];
         if self.quick {
-            frames.truncate(1);
+            // The two layouts the bench times: one frame and a full window.
+            frames.remove(1);
         }
         for n in frames {
             let dev = self.device.clone();
@@ -533,10 +534,15 @@ impl Suite {
                 true,
             );
         }
-        // Small odd cases: GQA, per-batch masks with an empty row, hd 64 and 128, no mask.
+        // Odd cases: GQA, per-batch masks with an empty row, hd 64, 128 and 72, no mask, and the
+        // prefix shapes.
         for (b, tq, tk, h, kvh, hd, masked) in [
             (2usize, 3usize, 37usize, 4usize, 2usize, 64usize, true),
             (1, 5, 300, 4, 1, 128, false),
+            // SigLIP's encoder: two images, 16 heads of 72 (padded to 128 by the mma kernel).
+            (2, 256, 256, 16, 16, 72, false),
+            // The VLM's prefix: 560 tokens over themselves.
+            (1, 560, 560, 8, 1, 256, true),
         ] {
             let dev = self.device.clone();
             let (q, qv) = normal(&mut self.rng, [b, tq, h, hd], 1.0, &dev, dtype);
@@ -589,6 +595,90 @@ impl Suite {
             },
             wv,
         )
+    }
+
+    /// [`reflex_kernels::linear`]: the tensor-core GEMM in bf16 (and once in f16), burn's
+    /// `Linear` in f32. Cases cover split K (the expert's few rows against wide K), ragged M, N
+    /// and K tails, a bias, the wide tile, a 3-D input, and a column-view weight.
+    fn gemm(&mut self, dtype: DType) {
+        let mut cases = vec![
+            (DYN, EXPERT, (HEADS + 2 * KV_HEADS) * HEAD_DIM, false),
+            (DYN, EXPERT_MLP, EXPERT, false),
+            (DYN, HEADS * HEAD_DIM, EXPERT, true),
+            (1, EXPERT, 2 * EXPERT, true),
+            (3, 72, 40, true),
+            (130, 200, 136, true),
+            (256, SIGLIP, 512, true),
+            (200, SIGLIP_MLP, 136, false),
+        ];
+        // The f64 oracle is a host loop: keep each case to a few hundred million products.
+        if self.quick {
+            cases.retain(|c| c.0 * c.1 * c.2 < 1 << 27);
+        }
+        let mut dtypes = vec![dtype];
+        if dtype == DType::BF16 {
+            dtypes.push(DType::F16);
+        }
+        let dev = self.device.clone();
+        for dt in dtypes {
+            for &(m, k, n, with_bias) in &cases {
+                // f16 shares the bf16 code but its mma and conversions: the small cases suffice.
+                if dt == DType::F16 && m * k * n >= 1 << 27 {
+                    continue;
+                }
+                let (x, xv) = normal(&mut self.rng, [m, k], 1.0, &dev, dt);
+                let (w, wv) = normal(&mut self.rng, [k, n], 0.03, &dev, dt);
+                let (b, bv) = normal(&mut self.rng, [n], 0.5, &dev, dt);
+                let lin = Linear {
+                    weight: Param::from_tensor(w),
+                    bias: with_bias.then(|| Param::from_tensor(b)),
+                };
+                let bias_f64 = with_bias.then(|| widen(&bv));
+                let want = oracle::linear(&widen(&xv), &widen(&wv), bias_f64.as_deref(), k, n);
+                let r = {
+                    let y = f32_tensor(&xv, [m, k], &dev).matmul(f32_tensor(&wv, [k, n], &dev));
+                    host(if with_bias {
+                        y + f32_tensor(&bv, [n], &dev).unsqueeze::<2>()
+                    } else {
+                        y
+                    })
+                };
+                let got = host(reflex_kernels::linear(&lin, x.clone()));
+                let case = format!(
+                    "[{m}, {k}]·[{k}, {n}]{}",
+                    if with_bias { " + b" } else { "" }
+                );
+                self.record("linear", case, dt, &got, &r, &want, true);
+                if m == 130 {
+                    // The same rows as [2, 65, K]; and the weight as a column view of a wider one.
+                    let got3 = host(reflex_kernels::linear(&lin, x.clone().reshape([2, 65, k])));
+                    self.record(
+                        "linear",
+                        format!("[2, 65, {k}]·[{k}, {n}]"),
+                        dt,
+                        &got3,
+                        &r,
+                        &want,
+                        true,
+                    );
+                    let wide = Tensor::cat(vec![lin.weight.val(), lin.weight.val()], 1);
+                    let view = Linear {
+                        weight: Param::from_tensor(wide.narrow(1, n, n)),
+                        bias: lin.bias.clone(),
+                    };
+                    let gotv = host(reflex_kernels::linear(&view, x.clone()));
+                    self.record(
+                        "linear",
+                        format!("[{m}, {k}]·view[{k}, {n}]"),
+                        dt,
+                        &gotv,
+                        &r,
+                        &want,
+                        true,
+                    );
+                }
+            }
+        }
     }
 
     fn packed(&mut self, dtype: DType) {
@@ -697,7 +787,7 @@ fn main() {
         quick,
     };
     type Group = fn(&mut Suite, DType);
-    let groups: [(&'static str, Group); 8] = [
+    let groups: [(&'static str, Group); 9] = [
         ("rms_norm", Suite::rms_norm),
         ("adaptive", Suite::adaptive),
         ("glu", Suite::glu),
@@ -706,6 +796,7 @@ fn main() {
         ("merge", Suite::merge),
         ("attention", Suite::attention),
         ("packed", Suite::packed),
+        ("gemm", Suite::gemm),
     ];
     for dtype in dtypes {
         println!("== {} ==", shared::dtype_name(dtype));

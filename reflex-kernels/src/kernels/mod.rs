@@ -8,13 +8,16 @@
 use cubecl::prelude::*;
 
 pub mod attention;
+pub mod attention_tc;
 #[cfg(all(test, feature = "cubecl-cpu"))]
 mod cpu_tests;
 pub mod elementwise;
+pub mod gemm_tc;
 pub mod gemv;
 pub mod merge;
 pub mod norm;
 pub mod poison;
+pub mod precompiled;
 
 /// The largest vector width `v ∈ {8, 4, 2, 1}` with `v · elem_bytes ≤ 16` that divides every
 /// value of `multiples_of` (sizes and strides in elements, byte offsets divided by the element

@@ -1,0 +1,230 @@
+// Tensor-core GEMM `out = x·w (+ bias)` for bf16/f16, f32 accumulation (mma.sync m16n8k16).
+//
+// Hand-written CUDA C++ that cubecl 0.11 compiles with NVRTC and launches on its own stream
+// (`PrecompiledSource`), so it orders with burn's kernels and records into CUDA graphs. No
+// headers: every device-specific step is inline PTX, so the text compiles anywhere NVRTC runs.
+//
+// The host (`gemm_tc.rs`) prepends the `#define`s: the tile (BM BN BK), the warp tile (WM WN),
+// STAGES, the problem (M N K, row strides LDA LDB), KSPLIT (K per split, a multiple of BK),
+// SPLITS, HAS_BIAS, F16 (0 = bf16). With SPLITS > 1 the kernel writes f32 partials
+// `[SPLITS, M, N]` and `reflex_gemm_reduce` sums them. Shapes need K, N, LDA, LDB multiples of 8
+// and 16-byte aligned operands (the host checks); rows and columns past M, N, K are zero-filled
+// on load and never stored.
+
+typedef unsigned short u16;
+typedef unsigned int u32;
+
+#define THREADS ((BM / WM) * (BN / WN) * 32)
+#define MT (WM / 16)
+#define NT (WN / 8)
+#define ACH (BK / 8)
+#define BCH (BN / 8)
+#define KT_TOTAL ((K + BK - 1) / BK)
+#define KT_SPLIT (KSPLIT / BK)
+
+static_assert(NT % 2 == 0, "two n8 tiles per ldmatrix.x4.trans");
+static_assert(ACH == 4 || ACH >= 8, "A rows of 64 or 128+ bytes");
+static_assert(BCH >= 8, "B rows of 128+ bytes");
+static_assert((BM * ACH) % THREADS == 0 && (BK * BCH) % THREADS == 0, "whole copy rounds");
+
+// 16-byte chunk `c` of smem row `r`, permuted so the 8 rows one ldmatrix reads hit 8 banks.
+__device__ __forceinline__ u32 swz_a(u32 r, u32 c) {
+    return ACH >= 8 ? (c ^ (r & 7)) : (c ^ ((r >> 1) & 3));
+}
+__device__ __forceinline__ u32 swz_b(u32 r, u32 c) { return c ^ (r & 7); }
+
+__device__ __forceinline__ u32 smem_addr(const void* p) {
+    return (u32)__cvta_generic_to_shared(p);
+}
+
+__device__ __forceinline__ void cp_async16(u32 dst, const void* src, bool valid) {
+    u32 n = valid ? 16 : 0;
+    asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(dst), "l"(src), "r"(n));
+}
+
+__device__ __forceinline__ u32 pack2(float lo, float hi) {
+    u32 r;
+#if F16
+    asm("cvt.rn.f16x2.f32 %0, %1, %2;\n" : "=r"(r) : "f"(hi), "f"(lo));
+#else
+    asm("cvt.rn.bf16x2.f32 %0, %1, %2;\n" : "=r"(r) : "f"(hi), "f"(lo));
+#endif
+    return r;
+}
+
+__device__ __forceinline__ float to_f32(u16 h) {
+#if F16
+    float f;
+    asm("cvt.f32.f16 %0, %1;\n" : "=f"(f) : "h"(h));
+    return f;
+#else
+    return __uint_as_float(((u32)h) << 16);
+#endif
+}
+
+extern "C" __global__ void __launch_bounds__(THREADS, 1)
+    reflex_gemm_tc(const u16* __restrict__ A, const u16* __restrict__ B,
+                   const u16* __restrict__ bias, void* __restrict__ out) {
+    __shared__ __align__(128) u16 sA[STAGES][BM * BK];
+    __shared__ __align__(128) u16 sB[STAGES][BK * BN];
+
+    const u32 tid = threadIdx.x;
+    const u32 lane = tid & 31;
+    const u32 warp = tid >> 5;
+    const u32 warp_m = warp / (BN / WN);
+    const u32 warp_n = warp % (BN / WN);
+    const u32 m0 = blockIdx.y * BM;
+    const u32 n0 = blockIdx.x * BN;
+    const u32 split = blockIdx.z;
+    const u32 kbeg = split * KSPLIT;
+    const u32 kend = min((u32)K, kbeg + (u32)KSPLIT);
+    const int kt_count = (int)min((u32)KT_SPLIT, (u32)KT_TOTAL - split * KT_SPLIT);
+
+    float acc[MT][NT][4];
+#pragma unroll
+    for (int i = 0; i < MT; ++i)
+#pragma unroll
+        for (int j = 0; j < NT; ++j)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) acc[i][j][e] = 0.f;
+
+    auto load_tile = [&](int stage, int kt) {
+        const u32 k0 = kbeg + (u32)kt * BK;
+#pragma unroll
+        for (int i = 0; i < (BM * ACH) / THREADS; ++i) {
+            const u32 idx = tid + i * THREADS;
+            const u32 r = idx / ACH, c = idx % ACH;
+            const u32 gm = m0 + r, gk = k0 + c * 8;
+            const bool ok = gm < M && gk < kend;
+            const u16* src = A + (ok ? (size_t)gm * LDA + gk : 0);
+            cp_async16(smem_addr(&sA[stage][r * BK + swz_a(r, c) * 8]), src, ok);
+        }
+#pragma unroll
+        for (int i = 0; i < (BK * BCH) / THREADS; ++i) {
+            const u32 idx = tid + i * THREADS;
+            const u32 r = idx / BCH, c = idx % BCH;
+            const u32 gk = k0 + r, gn = n0 + c * 8;
+            const bool ok = gk < kend && gn < N;
+            const u16* src = B + (ok ? (size_t)gk * LDB + gn : 0);
+            cp_async16(smem_addr(&sB[stage][r * BN + swz_b(r, c) * 8]), src, ok);
+        }
+    };
+
+#pragma unroll
+    for (int s = 0; s < STAGES - 1; ++s) {
+        if (s < kt_count) load_tile(s, s);
+        asm volatile("cp.async.commit_group;\n" ::);
+    }
+
+    for (int kt = 0; kt < kt_count; ++kt) {
+        asm volatile("cp.async.wait_group %0;\n" ::"n"(STAGES - 2));
+        __syncthreads();
+        {
+            const int next = kt + STAGES - 1;
+            if (next < kt_count) load_tile(next % STAGES, next);
+            asm volatile("cp.async.commit_group;\n" ::);
+        }
+        const u16* a_s = sA[kt % STAGES];
+        const u16* b_s = sB[kt % STAGES];
+#pragma unroll
+        for (int kk = 0; kk < BK / 16; ++kk) {
+            u32 af[MT][4];
+            u32 bf[NT][2];
+#pragma unroll
+            for (int mi = 0; mi < MT; ++mi) {
+                const u32 r = warp_m * WM + mi * 16 + (lane & 15);
+                const u32 c = kk * 2 + (lane >> 4);
+                const u32 addr = smem_addr(&a_s[r * BK + swz_a(r, c) * 8]);
+                asm volatile(
+                    "ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                    : "=r"(af[mi][0]), "=r"(af[mi][1]), "=r"(af[mi][2]), "=r"(af[mi][3])
+                    : "r"(addr));
+            }
+#pragma unroll
+            for (int nj = 0; nj < NT / 2; ++nj) {
+                const u32 r = kk * 16 + (lane & 15);
+                const u32 c = (warp_n * WN + nj * 16) / 8 + (lane >> 4);
+                const u32 addr = smem_addr(&b_s[r * BN + swz_b(r, c) * 8]);
+                asm volatile(
+                    "ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                    : "=r"(bf[2 * nj][0]), "=r"(bf[2 * nj][1]), "=r"(bf[2 * nj + 1][0]),
+                      "=r"(bf[2 * nj + 1][1])
+                    : "r"(addr));
+            }
+#pragma unroll
+            for (int mi = 0; mi < MT; ++mi)
+#pragma unroll
+                for (int ni = 0; ni < NT; ++ni) {
+#if F16
+                    asm volatile(
+                        "mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 "
+#else
+                    asm volatile(
+                        "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 "
+#endif
+                        "{%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};\n"
+                        : "+f"(acc[mi][ni][0]), "+f"(acc[mi][ni][1]), "+f"(acc[mi][ni][2]),
+                          "+f"(acc[mi][ni][3])
+                        : "r"(af[mi][0]), "r"(af[mi][1]), "r"(af[mi][2]), "r"(af[mi][3]),
+                          "r"(bf[ni][0]), "r"(bf[ni][1]));
+                }
+        }
+    }
+    asm volatile("cp.async.wait_group 0;\n" ::);
+
+    // Thread (g, t) of each m16n8 tile holds rows g and g + 8, columns 2t and 2t + 1.
+    const u32 g = lane >> 2, t = lane & 3;
+#pragma unroll
+    for (int mi = 0; mi < MT; ++mi)
+#pragma unroll
+        for (int ni = 0; ni < NT; ++ni) {
+            const u32 col = n0 + warp_n * WN + ni * 8 + 2 * t;
+            if (col >= N) continue;
+#pragma unroll
+            for (int half = 0; half < 2; ++half) {
+                const u32 row = m0 + warp_m * WM + mi * 16 + g + 8 * half;
+                if (row >= M) continue;
+                float v0 = acc[mi][ni][2 * half], v1 = acc[mi][ni][2 * half + 1];
+#if SPLITS > 1
+                float2* ws = (float2*)out + ((size_t)split * M * N + (size_t)row * N + col) / 2;
+                *ws = make_float2(v0, v1);
+#else
+#if HAS_BIAS
+                v0 += to_f32(bias[col]);
+                v1 += to_f32(bias[col + 1]);
+#endif
+                ((u32*)out)[((size_t)row * N + col) / 2] = pack2(v0, v1);
+#endif
+            }
+        }
+}
+
+// Sums the SPLITS f32 partials `[SPLITS, M, N]` (plus the bias) into `out` `[M, N]`, four
+// columns per thread (N is a multiple of 8).
+extern "C" __global__ void __launch_bounds__(256)
+    reflex_gemm_reduce(const float* __restrict__ ws, const u16* __restrict__ bias,
+                       u16* __restrict__ out) {
+    const size_t quad = (size_t)blockIdx.x * 256 + threadIdx.x;
+    const size_t total = (size_t)M * N / 4;
+    if (quad >= total) return;
+    float4 s = ((const float4*)ws)[quad];
+#pragma unroll
+    for (int p = 1; p < SPLITS; ++p) {
+        const float4 v = ((const float4*)ws)[quad + (size_t)p * total];
+        s.x += v.x;
+        s.y += v.y;
+        s.z += v.z;
+        s.w += v.w;
+    }
+#if HAS_BIAS
+    const u32 col = (u32)((quad * 4) % N);
+    s.x += to_f32(bias[col]);
+    s.y += to_f32(bias[col + 1]);
+    s.z += to_f32(bias[col + 2]);
+    s.w += to_f32(bias[col + 3]);
+#endif
+    uint2 packed;
+    packed.x = pack2(s.x, s.y);
+    packed.y = pack2(s.z, s.w);
+    ((uint2*)out)[quad] = packed;
+}

@@ -1,0 +1,50 @@
+//! Launches the tensor-core GEMM: `gemm_tc.cu` with a [`TcGemmPlan`]'s `#define`s.
+
+use cubecl::prelude::*;
+use cubecl::server::Handle;
+
+use super::precompiled::Precompiled;
+use crate::tc_plan::TcGemmPlan;
+
+const BODY: &str = include_str!("gemm_tc.cu");
+
+/// `out = x·w (+ bias)` per `plan`. `x`, `w`, `bias` and `out` are 16-bit buffers laid out as
+/// the plan says (rows of `lda`/`ldb` elements, 16-byte aligned); `out` is `[M, N]` contiguous.
+/// `workspace` (f32 `[splits, M, N]`) is needed when the plan splits K.
+pub fn launch_tc_gemm(
+    client: &Client,
+    plan: &TcGemmPlan,
+    x: Handle,
+    w: Handle,
+    bias: Option<Handle>,
+    out: Handle,
+    workspace: Option<Handle>,
+) {
+    let defines = plan.defines();
+    let bias = bias.unwrap_or_else(|| w.clone());
+    let kernel = |entry, threads| Precompiled {
+        body: BODY,
+        defines: defines.clone(),
+        entry,
+        threads,
+    };
+    match workspace.filter(|_| plan.splits > 1) {
+        None => kernel("reflex_gemm_tc", plan.tile.threads() as u32).launch(
+            client,
+            plan.grid(),
+            vec![x, w, bias, out],
+        ),
+        Some(ws) => {
+            kernel("reflex_gemm_tc", plan.tile.threads() as u32).launch(
+                client,
+                plan.grid(),
+                vec![x, w, bias.clone(), ws.clone()],
+            );
+            kernel("reflex_gemm_reduce", 256).launch(
+                client,
+                [plan.reduce_grid(), 1, 1],
+                vec![ws, bias, out],
+            );
+        }
+    }
+}

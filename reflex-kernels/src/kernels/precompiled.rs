@@ -1,0 +1,67 @@
+//! Hand-written CUDA C++ kernels handed to cubecl as precompiled source: NVRTC compiles each
+//! (text, `#define`s) pair once, on first use, and cubecl launches it on its own stream, so it
+//! orders with burn's kernels and records into CUDA graphs.
+
+use cubecl::ir::metadata::Info;
+use cubecl::ir::settings::Dim3;
+use cubecl::ir::{ElemType, UIntKind};
+use cubecl::prelude::*;
+use cubecl::server::{Handle, KernelArguments};
+
+/// One entry point of a kernel text, compiled with `defines` prepended.
+pub struct Precompiled {
+    /// The kernel text (a constant whose entry points no other text uses).
+    pub body: &'static str,
+    /// `#define` lines prepended to `body`.
+    pub defines: String,
+    /// The `extern "C"` entry point.
+    pub entry: &'static str,
+    /// Threads per CTA (the text's `__launch_bounds__`).
+    pub threads: u32,
+}
+
+impl Precompiled {
+    /// Launches on `grid` with `buffers` as the kernel's pointer arguments, in order.
+    pub fn launch(self, client: &Client, grid: [u32; 3], buffers: Vec<Handle>) {
+        let args = buffers
+            .into_iter()
+            .fold(KernelArguments::new(), |a, h| a.with_buffer(h.binding()));
+        let [x, y, z] = grid;
+        client.launch(Box::new(self), CubeCount::Static(x, y, z), args);
+    }
+}
+
+impl KernelMetadata for Precompiled {
+    fn id(&self) -> KernelId {
+        // Keys cubecl's compilation caches. Entry points are unique across the texts, so with
+        // the defines they fix the source.
+        KernelId::new::<Self>().info((self.entry, self.defines.clone()))
+    }
+
+    fn address_type(&self) -> ElemType {
+        ElemType::UInt(UIntKind::U32)
+    }
+}
+
+impl CubeKernel for Precompiled {
+    fn define(&self) -> KernelDefinition {
+        let settings = KernelSettings::new(
+            Dim3::new_1d(self.threads),
+            ExecutionMode::Checked,
+            AddressType::U32,
+        );
+        KernelDefinition {
+            body: Scope::root(settings.clone()),
+            settings,
+            info: Info::default(),
+        }
+    }
+
+    fn source(&self) -> Option<PrecompiledSource> {
+        Some(PrecompiledSource {
+            source: format!("{}{}", self.defines, self.body),
+            entrypoint_name: self.entry.to_string(),
+            lang: "cuda",
+        })
+    }
+}

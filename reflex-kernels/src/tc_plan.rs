@@ -1,0 +1,477 @@
+//! How the tensor-core kernels (`kernels/gemm_tc.cu`, `kernels/attention_tc.cu`) cover one
+//! problem: tiles, splits, grids, the text of their `#define`s. Pure bookkeeping, tested without
+//! a GPU.
+
+/// A CTA tile and its warp tiling.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct TcTile {
+    /// Rows of the CTA tile.
+    pub bm: usize,
+    /// Columns of the CTA tile.
+    pub bn: usize,
+    /// K depth of one pipeline stage.
+    pub bk: usize,
+    /// Rows of one warp's tile.
+    pub wm: usize,
+    /// Columns of one warp's tile.
+    pub wn: usize,
+    /// cp.async pipeline stages (all of them in 48 KiB of static shared memory).
+    pub stages: usize,
+}
+
+impl TcTile {
+    /// Few rows (the expert's 50-51 action tokens): 4 warps, a 64-deep K stage so each copy
+    /// round moves whole 128-byte weight rows.
+    pub const SKINNY: Self = Self {
+        bm: 64,
+        bn: 64,
+        bk: 64,
+        wm: 32,
+        wn: 32,
+        stages: 3,
+    };
+    /// Many rows (prefix, vision tower): 8 warps of 64×32.
+    pub const WIDE: Self = Self {
+        bm: 128,
+        bn: 128,
+        bk: 32,
+        wm: 64,
+        wn: 32,
+        stages: 3,
+    };
+
+    /// Threads of one CTA.
+    pub fn threads(&self) -> usize {
+        (self.bm / self.wm) * (self.bn / self.wn) * 32
+    }
+
+    /// Static shared memory of one CTA, bytes (16-bit operands).
+    pub fn shared_bytes(&self) -> usize {
+        self.stages * (self.bm * self.bk + self.bk * self.bn) * 2
+    }
+}
+
+/// One problem `out[M, N] = x[M, K]·w[K, N] (+ bias[N])` as the kernel runs it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct TcGemmPlan {
+    /// The tile.
+    pub tile: TcTile,
+    /// Rows of `x` and `out`.
+    pub m: usize,
+    /// Columns of `w` and `out`.
+    pub n: usize,
+    /// Inner dimension.
+    pub k: usize,
+    /// Row stride of `x`, elements.
+    pub lda: usize,
+    /// Row stride of `w`, elements.
+    pub ldb: usize,
+    /// K per split (a multiple of the tile's `bk`).
+    pub ksplit: usize,
+    /// K splits (`grid.z`); above 1 the kernel writes f32 partials and a reduce kernel sums them.
+    pub splits: usize,
+    /// Whether a bias is added.
+    pub has_bias: bool,
+    /// f16 operands (bf16 otherwise).
+    pub f16: bool,
+}
+
+/// Most K splits (each split's partials are `M·N` f32 written and read once more).
+const MAX_SPLITS: usize = 16;
+/// Fewest K tiles one split runs, so its pipeline fills.
+const MIN_TILES_PER_SPLIT: usize = 4;
+
+impl TcGemmPlan {
+    /// The plan for a problem, or `None` when the kernel cannot take it: an empty dimension, or
+    /// `K`, `N` or a row stride not a multiple of 8 (16-byte copies of 16-bit elements).
+    /// `sms` is the device's streaming multiprocessor count: problems with fewer output tiles
+    /// than half of it split K so the grid covers the device.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        [m, n, k]: [usize; 3],
+        lda: usize,
+        ldb: usize,
+        has_bias: bool,
+        f16: bool,
+        sms: usize,
+    ) -> Option<Self> {
+        let aligned = [k, n, lda, ldb].iter().all(|v| v.is_multiple_of(8));
+        if m == 0 || n == 0 || k == 0 || !aligned || lda < k || ldb < n {
+            return None;
+        }
+        let tile = if m <= TcTile::SKINNY.bm {
+            TcTile::SKINNY
+        } else {
+            TcTile::WIDE
+        };
+        let tiles = m.div_ceil(tile.bm) * n.div_ceil(tile.bn);
+        let k_tiles = k.div_ceil(tile.bk);
+        let mut per_split = k_tiles;
+        if tiles * 2 <= sms {
+            let want = sms.div_ceil(tiles).min(MAX_SPLITS);
+            per_split = k_tiles.div_ceil(want).max(MIN_TILES_PER_SPLIT).min(k_tiles);
+        }
+        let splits = k_tiles.div_ceil(per_split);
+        Some(Self {
+            tile,
+            m,
+            n,
+            k,
+            lda,
+            ldb,
+            ksplit: per_split * tile.bk,
+            splits,
+            has_bias,
+            f16,
+        })
+    }
+
+    /// The GEMM kernel's grid: `(N tiles, M tiles, splits)`.
+    pub fn grid(&self) -> [u32; 3] {
+        [
+            self.n.div_ceil(self.tile.bn) as u32,
+            self.m.div_ceil(self.tile.bm) as u32,
+            self.splits as u32,
+        ]
+    }
+
+    /// The reduce kernel's grid (256 threads, four outputs each); only launched when
+    /// `splits > 1`.
+    pub fn reduce_grid(&self) -> u32 {
+        (self.m * self.n / 4).div_ceil(256) as u32
+    }
+
+    /// The `#define`s the kernel text is compiled with (they also key its compilation cache).
+    pub fn defines(&self) -> String {
+        let t = &self.tile;
+        let values = [
+            ("BM", t.bm),
+            ("BN", t.bn),
+            ("BK", t.bk),
+            ("WM", t.wm),
+            ("WN", t.wn),
+            ("STAGES", t.stages),
+            ("M", self.m),
+            ("N", self.n),
+            ("K", self.k),
+            ("LDA", self.lda),
+            ("LDB", self.ldb),
+            ("KSPLIT", self.ksplit),
+            ("SPLITS", self.splits),
+            ("HAS_BIAS", self.has_bias as usize),
+            ("F16", self.f16 as usize),
+        ];
+        values
+            .iter()
+            .map(|(k, v)| format!("#define {k} {v}\n"))
+            .collect()
+    }
+}
+
+/// Whether attention over `dtype` tensors of head dim `head_dim` runs the tensor-core kernel
+/// (given heads that KV heads divide, which the public function checks): 16-bit, enabled
+/// ([`crate::set_tensor_cores`]), a head dim the kernel pads (a multiple of 8 up to 256).
+pub fn attention_tensor_cores(dtype: burn::tensor::DType, head_dim: usize) -> bool {
+    use burn::tensor::DType;
+    matches!(dtype, DType::BF16 | DType::F16)
+        && crate::switch::tensor_cores_enabled()
+        && head_dim.is_multiple_of(8)
+        && (8..=256).contains(&head_dim)
+}
+
+/// Rows (query token × group head pairs) of one attention CTA.
+pub const ATTN_ROWS: usize = 64;
+/// Keys of one attention tile.
+pub const ATTN_KEYS: usize = 16;
+/// Fewest keys one attention split takes.
+const ATTN_MIN_KEYS_PER_SPLIT: usize = 64;
+/// Attention CTAs that fit one multiprocessor at once (168 registers × 128 threads).
+const ATTN_CTAS_PER_SM: usize = 3;
+
+/// One attention problem as `attention_tc.cu` runs it: `q` `[B, Tq, H, hd]`, `k`/`v`
+/// `[B, Tk, KV, hd]` with element strides over (batch, token, head), an optional mask
+/// `[B or 1, Tq, Tk]`.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub struct TcAttentionPlan {
+    /// Batch.
+    pub batch: usize,
+    /// Query tokens.
+    pub tq: usize,
+    /// Keys.
+    pub tk: usize,
+    /// Query heads.
+    pub heads: usize,
+    /// KV heads (they divide `heads`).
+    pub kv_heads: usize,
+    /// Head dim.
+    pub head_dim: usize,
+    /// `q`, `k`, `v` element strides over (batch, token, head).
+    pub strides: [[usize; 3]; 3],
+    /// The mask's element type (`"unsigned char"`, `"unsigned int"`) and batch stride (0: one
+    /// mask for all), if any.
+    pub mask: Option<(&'static str, usize)>,
+    /// Keys per split (a multiple of [`ATTN_KEYS`]).
+    pub per_split: usize,
+    /// Key splits; above 1 a combine kernel merges the partials.
+    pub splits: usize,
+    /// f16 operands (bf16 otherwise).
+    pub f16: bool,
+}
+
+impl TcAttentionPlan {
+    /// The plan, or `None` when the kernel cannot take the problem: a head dim that is not a
+    /// multiple of 8 up to 256 (the kernel pads it to a multiple of 64), heads that KV heads do
+    /// not divide, no keys or queries, or a stride that breaks 16-byte head rows.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        [batch, tq, tk, heads, kv_heads, head_dim]: [usize; 6],
+        strides: [[usize; 3]; 3],
+        mask: Option<(&'static str, usize)>,
+        f16: bool,
+        sms: usize,
+    ) -> Option<Self> {
+        let fits = head_dim.is_multiple_of(8)
+            && (8..=256).contains(&head_dim)
+            && kv_heads > 0
+            && heads % kv_heads == 0
+            && batch * tq * tk > 0
+            && strides.iter().flatten().all(|s| s.is_multiple_of(8));
+        if !fits {
+            return None;
+        }
+        let group = heads / kv_heads;
+        let base = (tq * group).div_ceil(ATTN_ROWS) * batch * kv_heads;
+        let want = (sms * ATTN_CTAS_PER_SM).div_ceil(base);
+        let splits = want.clamp(1, (tk / ATTN_MIN_KEYS_PER_SPLIT).max(1));
+        let per_split = tk.div_ceil(splits).next_multiple_of(ATTN_KEYS);
+        Some(Self {
+            batch,
+            tq,
+            tk,
+            heads,
+            kv_heads,
+            head_dim,
+            strides,
+            mask,
+            per_split,
+            splits: tk.div_ceil(per_split),
+            f16,
+        })
+    }
+
+    /// `(token, head)` rows of one KV head's group.
+    pub fn rows(&self) -> usize {
+        self.tq * (self.heads / self.kv_heads)
+    }
+
+    /// The partial kernel's grid: `(splits, row blocks, batch·KV heads)`.
+    pub fn grid(&self) -> [u32; 3] {
+        [
+            self.splits as u32,
+            self.rows().div_ceil(ATTN_ROWS) as u32,
+            (self.batch * self.kv_heads) as u32,
+        ]
+    }
+
+    /// f32 elements of the split partials (accumulators, then max and sum per row); 0 without
+    /// a split.
+    pub fn partial_len(&self) -> usize {
+        if self.splits == 1 {
+            return 0;
+        }
+        self.splits * self.batch * self.kv_heads * self.rows() * (self.head_dim + 2)
+    }
+
+    /// The combine kernel's grid (256 threads, four head-dim elements each).
+    pub fn combine_grid(&self) -> u32 {
+        (self.batch * self.kv_heads * self.rows() * self.head_dim / 4).div_ceil(256) as u32
+    }
+
+    /// The `#define`s the kernel text is compiled with.
+    pub fn defines(&self) -> String {
+        let [qs, ks, vs] = self.strides;
+        let (mask_t, mask_bs) = self.mask.unwrap_or(("unsigned char", 0));
+        let mut text = format!("#define MASK_T {mask_t}\n");
+        let values = [
+            ("HD", self.head_dim),
+            ("HDP", self.head_dim.next_multiple_of(64)),
+            ("G", self.heads / self.kv_heads),
+            ("TQ", self.tq),
+            ("TK", self.tk),
+            ("KVH", self.kv_heads),
+            ("BATCH", self.batch),
+            ("QS0", qs[0]),
+            ("QS1", qs[1]),
+            ("QS2", qs[2]),
+            ("KS0", ks[0]),
+            ("KS1", ks[1]),
+            ("KS2", ks[2]),
+            ("VS0", vs[0]),
+            ("VS1", vs[1]),
+            ("VS2", vs[2]),
+            ("HAS_MASK", self.mask.is_some() as usize),
+            ("MASK_BS", mask_bs),
+            ("PER", self.per_split),
+            ("SPLITS", self.splits),
+            ("F16", self.f16 as usize),
+        ];
+        for (k, v) in values {
+            text += &format!("#define {k} {v}\n");
+        }
+        text
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const H100_SMS: usize = 132;
+
+    /// Every split runs at least one K tile, and the splits cover K exactly once.
+    fn check_cover(p: &TcGemmPlan) {
+        assert_eq!(p.ksplit % p.tile.bk, 0);
+        assert!(
+            p.ksplit * (p.splits - 1) < p.k,
+            "{p:?}: the last split is empty"
+        );
+        assert!(p.ksplit * p.splits >= p.k, "{p:?}: K is not covered");
+    }
+
+    #[test]
+    fn tiles_fit_static_shared_memory_and_copy_rounds() {
+        for t in [TcTile::SKINNY, TcTile::WIDE] {
+            assert!(t.shared_bytes() <= 48 * 1024, "{t:?}");
+            assert_eq!((t.bm * t.bk / 8) % t.threads(), 0, "{t:?}");
+            assert_eq!((t.bk * t.bn / 8) % t.threads(), 0, "{t:?}");
+            assert_eq!((t.wn / 8) % 2, 0, "{t:?}");
+        }
+    }
+
+    #[test]
+    fn the_expert_shapes_split_k_to_cover_the_device() {
+        // Pi0's expert at 51 rows: o_proj 2048 → 1024 and down 4096 → 1024 have 16 output tiles.
+        for k in [2048, 4096] {
+            let p = TcGemmPlan::new([51, 1024, k], k, 1024, false, false, H100_SMS).unwrap();
+            assert_eq!(p.tile, TcTile::SKINNY);
+            assert_eq!(p.splits, 8, "{p:?}");
+            check_cover(&p);
+            let [x, y, z] = p.grid();
+            assert!((x * y * z) as usize >= H100_SMS / 2);
+        }
+        // gate/up 1024 → 8192: 128 tiles already, no split.
+        let p = TcGemmPlan::new([51, 8192, 1024], 1024, 8192, false, false, H100_SMS).unwrap();
+        assert_eq!((p.splits, p.grid()), (1, [128, 1, 1]));
+    }
+
+    #[test]
+    fn wide_problems_do_not_split() {
+        let p = TcGemmPlan::new([560, 32768, 2048], 2048, 32768, false, false, H100_SMS).unwrap();
+        assert_eq!(p.tile, TcTile::WIDE);
+        assert_eq!((p.splits, p.ksplit, p.grid()), (1, 2048, [256, 5, 1]));
+    }
+
+    #[test]
+    fn ragged_k_splits_cover_every_tile_once() {
+        // SigLIP's fc2 (K = 4304 = 134.5 tiles of 32) with few output tiles.
+        for (m, n, k) in [(51, 1152, 4304), (8, 64, 4304), (3, 8, 8), (64, 8, 72)] {
+            let p = TcGemmPlan::new([m, n, k], k, n, true, false, H100_SMS).unwrap();
+            check_cover(&p);
+        }
+    }
+
+    #[test]
+    fn unaligned_or_empty_problems_have_no_plan() {
+        let ok = |m, n, k, lda, ldb| TcGemmPlan::new([m, n, k], lda, ldb, false, true, 132);
+        assert!(ok(4, 16, 16, 16, 16).is_some());
+        assert!(ok(4, 12, 16, 16, 12).is_none(), "N % 8");
+        assert!(ok(4, 16, 12, 12, 16).is_none(), "K % 8");
+        assert!(ok(4, 16, 16, 20, 16).is_none(), "row stride % 8");
+        assert!(ok(4, 16, 16, 8, 16).is_none(), "row stride below K");
+        assert!(ok(0, 16, 16, 16, 16).is_none(), "no rows");
+    }
+
+    #[test]
+    fn defines_name_every_parameter_the_kernel_reads() {
+        let p = TcGemmPlan::new([51, 1024, 4096], 4096, 1024, true, false, H100_SMS).unwrap();
+        let text = p.defines();
+        let kernel = include_str!("kernels/gemm_tc.cu");
+        for name in [
+            "BM", "BN", "BK", "WM", "WN", "STAGES", "M", "N", "K", "LDA", "LDB", "KSPLIT",
+            "SPLITS", "HAS_BIAS", "F16",
+        ] {
+            assert!(text.contains(&format!("#define {name} ")), "{name}");
+            assert!(kernel.contains(name), "the kernel never reads {name}");
+        }
+        assert!(text.contains("#define SPLITS 8\n") && text.contains("#define HAS_BIAS 1\n"));
+    }
+
+    fn pi0_attention(tk: usize) -> TcAttentionPlan {
+        let q = [51 * 2560, 2560, 256];
+        let kv = [tk * 256, 256, 256];
+        TcAttentionPlan::new(
+            [1, 51, tk, 8, 1, 256],
+            [q, kv, kv],
+            Some(("unsigned char", 0)),
+            false,
+            H100_SMS,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn attention_splits_cover_the_keys_and_fill_the_device() {
+        for tk in [611, 5651, 17, 64, 65] {
+            let p = pi0_attention(tk);
+            assert_eq!(p.per_split % ATTN_KEYS, 0);
+            assert!(p.per_split * (p.splits - 1) < tk, "{p:?}: an empty split");
+            assert!(p.per_split * p.splits >= tk, "{p:?}: keys not covered");
+            assert!(
+                p.per_split >= ATTN_MIN_KEYS_PER_SPLIT || p.splits == 1,
+                "{p:?}"
+            );
+        }
+        // 408 rows in 7 blocks; 5651 keys split until about three CTAs per multiprocessor.
+        let p = pi0_attention(5651);
+        assert_eq!(p.grid()[1..], [7, 1]);
+        let ctas = p.grid().iter().product::<u32>() as usize;
+        assert!((H100_SMS * 2..=H100_SMS * 4).contains(&ctas), "{ctas}");
+        assert_eq!(p.partial_len(), p.splits * 408 * 258);
+        assert_eq!(pi0_attention(40).partial_len(), 0);
+    }
+
+    #[test]
+    fn attention_rejects_what_the_kernel_cannot_take() {
+        let s = [[64, 64, 64]; 3];
+        let plan = |d: [usize; 6], s| TcAttentionPlan::new(d, s, None, false, 132);
+        assert!(plan([1, 4, 9, 4, 2, 64], s).is_some());
+        assert!(
+            plan([1, 4, 9, 4, 2, 72], s).is_some(),
+            "SigLIP's 72, padded"
+        );
+        assert!(plan([1, 4, 9, 4, 2, 12], s).is_none(), "hd % 8");
+        assert!(plan([1, 4, 9, 4, 2, 512], s).is_none(), "hd > 256");
+        assert!(
+            plan([1, 4, 9, 4, 3, 64], s).is_none(),
+            "KV does not divide H"
+        );
+        assert!(plan([1, 4, 0, 4, 2, 64], s).is_none(), "no keys");
+        assert!(
+            plan([1, 4, 9, 4, 2, 64], [[64, 68, 64], s[1], s[2]]).is_none(),
+            "stride"
+        );
+    }
+
+    #[test]
+    fn attention_defines_name_every_parameter_the_kernel_reads() {
+        let text = pi0_attention(611).defines();
+        let kernel = include_str!("kernels/attention_tc.cu");
+        for name in [
+            "HD", "HDP", "G", "TQ", "TK", "KVH", "BATCH", "QS0", "QS1", "QS2", "KS0", "KS1", "KS2",
+            "VS0", "VS1", "VS2", "HAS_MASK", "MASK_T", "MASK_BS", "PER", "SPLITS", "F16",
+        ] {
+            assert!(text.contains(&format!("#define {name} ")), "{name}");
+            assert!(kernel.contains(name), "the kernel never reads {name}");
+        }
+    }
+}
