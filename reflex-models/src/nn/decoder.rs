@@ -10,7 +10,7 @@
 use burn::nn::{Embedding, Linear};
 use burn::prelude::*;
 use reflex_kernels::{
-    GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, gated_residual,
+    GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, gated_residual, linear,
 };
 use reflex_norm::{AdaptiveRmsNorm, AdaptiveRmsNormConfig, RmsNorm, RmsNormConfig};
 
@@ -340,9 +340,9 @@ impl AttentionProj {
             return qkv;
         }
         (
-            split(self.q_proj.forward(h.clone()), self.num_heads),
-            split(self.k_proj.forward(h.clone()), self.num_kv_heads),
-            split(self.v_proj.forward(h), self.num_kv_heads),
+            split(linear(&self.q_proj, h.clone()), self.num_heads),
+            split(linear(&self.k_proj, h.clone()), self.num_kv_heads),
+            split(linear(&self.v_proj, h), self.num_kv_heads),
         )
     }
 
@@ -356,7 +356,7 @@ impl AttentionProj {
         let mut shape = [0usize; R];
         shape[..R - 1].copy_from_slice(&dims[..R - 1]);
         shape[R - 1] = self.num_heads * self.head_dim;
-        self.o_proj.forward(a.reshape(shape))
+        linear(&self.o_proj, a.reshape(shape))
     }
 }
 
@@ -420,7 +420,7 @@ impl GatedMlp {
     /// # Shapes
     /// - `h`: `[..., d_model]` → `[..., d_model]`
     pub fn forward<const R: usize>(&self, h: Tensor<R>) -> crate::Result<Tensor<R>> {
-        Ok(self.down_proj.forward(self.gate_up.forward(h)?))
+        Ok(linear(&self.down_proj, self.gate_up.forward(h)?))
     }
 }
 

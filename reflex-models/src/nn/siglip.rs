@@ -7,9 +7,9 @@
 use burn::nn::conv::Conv2d;
 use burn::nn::{Embedding, LayerNorm, Linear};
 use burn::prelude::*;
+use reflex_kernels::{KernelError, dynamic_attention, linear};
 
 use super::activation::Activation;
-use super::attention::attention;
 use crate::loader::VarBuilder;
 
 /// Shape of a SigLIP vision tower.
@@ -99,15 +99,18 @@ impl SiglipAttention {
     ///
     /// # Shapes
     /// - `x`: `[B, N, W]` → `[B, N, W]`
-    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+    ///
+    /// # Errors
+    /// What [`dynamic_attention`] rejects (not reachable: q, k, v share one shape).
+    pub fn forward(&self, x: Tensor<3>) -> Result<Tensor<3>, KernelError> {
         let [b, n, w] = x.dims();
         let hd = w / self.num_heads;
         let split = |t: Tensor<3>| t.reshape([b, n, self.num_heads, hd]);
-        let q = split(self.q_proj.forward(x.clone()));
-        let k = split(self.k_proj.forward(x.clone()));
-        let v = split(self.v_proj.forward(x));
-        let a = attention(q, k, v, None).reshape([b, n, w]);
-        self.out_proj.forward(a)
+        let q = split(linear(&self.q_proj, x.clone()));
+        let k = split(linear(&self.k_proj, x.clone()));
+        let v = split(linear(&self.v_proj, x));
+        let a = dynamic_attention(q, k, v, None)?.reshape([b, n, w]);
+        Ok(linear(&self.out_proj, a))
     }
 }
 
@@ -162,14 +165,17 @@ impl SiglipEncoderLayer {
 
     /// # Shapes
     /// - `x`: `[B, N, W]` → `[B, N, W]`
-    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let x = x.clone() + self.self_attn.forward(self.layer_norm1.forward(x));
+    ///
+    /// # Errors
+    /// See [`SiglipAttention::forward`].
+    pub fn forward(&self, x: Tensor<3>) -> Result<Tensor<3>, KernelError> {
+        let x = x.clone() + self.self_attn.forward(self.layer_norm1.forward(x))?;
         let h = self.layer_norm2.forward(x.clone());
-        let h = self
-            .mlp
-            .fc2
-            .forward(self.mlp.activation.forward(self.mlp.fc1.forward(h)));
-        x + h
+        let h = linear(
+            &self.mlp.fc2,
+            self.mlp.activation.forward(linear(&self.mlp.fc1, h)),
+        );
+        Ok(x + h)
     }
 }
 
@@ -212,11 +218,14 @@ impl SiglipVisionTransformer {
     /// # Shapes
     /// - `images`: `[B, C, S, S]` in the activation dtype
     /// - output: `[B, N, W]` after the post-LayerNorm
-    pub fn forward(&self, images: Tensor<4>) -> Tensor<3> {
+    ///
+    /// # Errors
+    /// See [`SiglipAttention::forward`].
+    pub fn forward(&self, images: Tensor<4>) -> Result<Tensor<3>, KernelError> {
         let mut x = self.embeddings.forward(images);
         for layer in &self.layers {
-            x = layer.forward(x);
+            x = layer.forward(x)?;
         }
-        self.post_layernorm.forward(x)
+        Ok(self.post_layernorm.forward(x))
     }
 }

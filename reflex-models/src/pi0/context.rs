@@ -4,11 +4,10 @@
 use burn::prelude::*;
 use burn::tensor::DType;
 use reflex_cache::{RopeTable, mask_tensor};
-use reflex_kernels::rope;
+use reflex_kernels::{dynamic_attention, rope};
 
 use super::masks::segment_mask;
 use crate::error::{ModelError, Result};
-use crate::nn::attention::attention;
 use crate::nn::decoder::DecoderLayer;
 
 /// One layer's keys and values, `[T, kv_heads, head_dim]` each (the cache's layout).
@@ -194,12 +193,12 @@ pub(crate) fn encode_layers(
             ),
             None => (k, p.v),
         };
-        let a = attention(
+        let a = dynamic_attention(
             q.unsqueeze_dim(0),
             k.unsqueeze_dim(0),
             v.unsqueeze_dim(0),
             Some(&mask),
-        )
+        )?
         .squeeze_dim::<3>(0);
         x = layer.post_attention(x, a, p.gate, None)?;
     }

@@ -2,7 +2,7 @@
 
 use burn::prelude::*;
 use burn::tensor::{DType, Int, TensorData};
-use reflex_kernels::{dynamic_attention, rope};
+use reflex_kernels::{dynamic_attention, linear, rope};
 
 use super::context::{Context, LayerKv, SegmentKv, check_segment, encode_layers};
 use super::head::Suffix;
@@ -70,8 +70,8 @@ impl PiModel {
         }
         check_finite("images", images)?;
         let pg = &self.paligemma_with_expert.paligemma;
-        let feats = pg.vision_tower.forward(images.clone().cast(self.dtype));
-        Ok(pg.multi_modal_projector.forward(feats))
+        let feats = pg.vision_tower.forward(images.clone().cast(self.dtype))?;
+        Ok(linear(&pg.multi_modal_projector, feats))
     }
 
     /// Language-token embeddings, `embed_tokens[id] · √width` (the factor is f32 `√width`, as

@@ -10,6 +10,7 @@
 
 use burn::nn::Linear;
 use burn::prelude::*;
+use reflex_kernels::linear;
 
 use crate::loader::VarBuilder;
 use crate::nn::activation::silu;
@@ -97,26 +98,24 @@ impl PiHead {
     ) -> Suffix {
         match self {
             Self::Pi0(h) => {
-                let actions = h.action_in_proj.forward(x_t);
+                let actions = linear(&h.action_in_proj, x_t);
                 let [n, w] = actions.dims();
                 let time = time_emb.expand([n, w]);
-                let mixed = h
-                    .action_time_mlp_in
-                    .forward(Tensor::cat(vec![actions, time], 1));
-                let actions = h.action_time_mlp_out.forward(silu(mixed));
+                let mixed = linear(&h.action_time_mlp_in, Tensor::cat(vec![actions, time], 1));
+                let actions = linear(&h.action_time_mlp_out, silu(mixed));
                 let embs = match state {
-                    Some(s) => Tensor::cat(vec![h.state_proj.forward(s), actions], 0),
+                    Some(s) => Tensor::cat(vec![linear(&h.state_proj, s), actions], 0),
                     None => actions,
                 };
                 Suffix { embs, cond: None }
             }
             Self::Pi05(h) => {
-                let cond = silu(
-                    h.time_mlp_out
-                        .forward(silu(h.time_mlp_in.forward(time_emb))),
-                );
+                let cond = silu(linear(
+                    &h.time_mlp_out,
+                    silu(linear(&h.time_mlp_in, time_emb)),
+                ));
                 Suffix {
-                    embs: h.action_in_proj.forward(x_t),
+                    embs: linear(&h.action_in_proj, x_t),
                     cond: Some(cond),
                 }
             }
@@ -129,8 +128,8 @@ impl PiHead {
     /// - `h`: `[chunk, width]` → `[chunk, max_action_dim]`
     pub fn velocity(&self, h: Tensor<2>) -> Tensor<2> {
         match self {
-            Self::Pi0(p) => p.action_out_proj.forward(h),
-            Self::Pi05(p) => p.action_out_proj.forward(h),
+            Self::Pi0(p) => linear(&p.action_out_proj, h),
+            Self::Pi05(p) => linear(&p.action_out_proj, h),
         }
     }
 }

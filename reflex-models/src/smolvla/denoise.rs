@@ -4,7 +4,7 @@
 use burn::prelude::*;
 use burn::tensor::DType;
 use reflex_cache::{SuffixRule, mask_tensor};
-use reflex_kernels::{dynamic_attention, rope};
+use reflex_kernels::{dynamic_attention, linear, rope};
 
 use super::masks::{cross_mask, suffix_rule};
 use super::model::SmolVlaModel;
@@ -86,7 +86,7 @@ impl SmolVlaModel {
                 ExpertLayerKind::CrossAttn => {
                     let a = &layer.self_attn;
                     let project = |x: &Tensor<3>, p: &burn::nn::Linear| {
-                        p.forward(x.clone().reshape([tc, kvh * hd])).reshape([
+                        linear(p, x.clone().reshape([tc, kvh * hd])).reshape([
                             tc,
                             a.num_kv_heads,
                             a.head_dim,
@@ -252,11 +252,7 @@ impl SmolVlaModel {
                         ModelError::Config(format!("cross K/V missing for cross layer {l}"))
                     })?;
                     let (h, _) = layer.input_layernorm.forward(x.clone(), None)?;
-                    let q = layer
-                        .self_attn
-                        .q_proj
-                        .forward(h)
-                        .reshape([chunk, heads, hd]);
+                    let q = linear(&layer.self_attn.q_proj, h).reshape([chunk, heads, hd]);
                     let q = rope(q, cos0, sin0)?;
                     dynamic_attention(
                         q.unsqueeze_dim(0),

@@ -3,7 +3,7 @@
 
 use burn::prelude::*;
 use burn::tensor::{DType, Int, TensorData};
-use reflex_kernels::rope;
+use reflex_kernels::{linear, rope};
 
 use super::model::SmolVlaModel;
 use crate::error::{ModelError, Result};
@@ -40,7 +40,7 @@ impl SmolVlaModel {
         }
         check_finite("images", images)?;
         let vlm = &self.vlm_with_expert.vlm;
-        let feats = vlm.vision_model.forward(images.clone().cast(self.dtype));
+        let feats = vlm.vision_model.forward(images.clone().cast(self.dtype))?;
         let scale = (self.arch.text.width as f64).sqrt() as f32;
         Ok(vlm.connector.forward(feats).mul_scalar(scale))
     }
@@ -255,7 +255,7 @@ impl SmolVlaModel {
         };
         let row = s.unsqueeze_dim::<2>(0).cast(self.dtype);
         match &self.head {
-            PiHead::Pi0(h) => Ok(h.state_proj.forward(row)),
+            PiHead::Pi0(h) => Ok(linear(&h.state_proj, row)),
             PiHead::Pi05(_) => Err(ModelError::Config("SmolVLA has a state_proj head".into())),
         }
     }

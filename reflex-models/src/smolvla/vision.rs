@@ -5,6 +5,7 @@
 
 use burn::nn::Linear;
 use burn::prelude::*;
+use reflex_kernels::linear;
 
 /// Pixel shuffle (space-to-depth) with factor `scale` on a square patch grid.
 ///
@@ -46,7 +47,7 @@ impl SmolVlmConnector {
     /// # Shapes
     /// - `x`: `[B, n·n, vision_width]` → `[B, (n/s)², text_width]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.proj.forward(pixel_shuffle(x, self.scale_factor))
+        linear(&self.proj, pixel_shuffle(x, self.scale_factor))
     }
 }
 
