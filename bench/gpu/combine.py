@@ -16,8 +16,9 @@ def main():
         "|---|---|---|---|---|---|---|---|---|",
     ]
     gemm = [r for r in rust["rows"] if r["kernel"] == "gemm"]
+    tc = {(r["shape"], r["dtype"]): r["fused_us"] for r in rust["rows"] if r["kernel"] == "gemm_tc"}
     for r in rust["rows"]:
-        if r["kernel"] == "gemm":
+        if r["kernel"] in ("gemm", "gemm_tc"):
             continue
         k = (r["kernel"], r["shape"], r["dtype"])
         tr = t.get(k, {})
@@ -30,10 +31,10 @@ def main():
     if gemm:
         lines += [
             "",
-            "GEMM, the projections' exact shapes: burn's autotuned matmul (the path every model projection takes), cubek's default strategy (burn without autotune) and torch.matmul (cuBLAS), same card.",
+            "GEMM, the projections' exact shapes: reflex's tensor-core GEMM (the path every model projection takes), burn's autotuned matmul, cubek's default strategy (burn without autotune) and torch.matmul (cuBLAS), same card.",
             "",
-            "| shape (M×K·K×N) | dtype | burn autotuned µs | TFLOP/s | default strategy µs | default ÷ autotuned | cuBLAS µs | cuBLAS TFLOP/s | autotuned ÷ cuBLAS time |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| shape (M×K·K×N) | dtype | tensor-core µs | TFLOP/s | burn autotuned µs | TFLOP/s | default strategy µs | cuBLAS µs | cuBLAS TFLOP/s | autotuned ÷ tensor-core | tensor-core ÷ cuBLAS time |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in gemm:
             dims = r["shape"].split()[-1].replace("·", "×").split("×")
@@ -42,8 +43,12 @@ def main():
             tr = t.get(("gemm", r["shape"], r["dtype"]), {})
             cu = tr.get("torch_eager_us")
             b, d = r["fused_us"], r["burn_ops_us"]
-            cu_cells = f"{cu:.1f} | {flop / cu / 1e6:.1f} | {b / cu:.2f}×" if cu else "– | – | –"
-            lines.append(f"| {r['shape']} | {r['dtype']} | {b:.1f} | {flop / b / 1e6:.1f} | {d:.1f} | {d / b:.2f}× | {cu_cells} |")
+            c = tc.get((r["shape"], r["dtype"]))
+            tc_cells = f"{c:.1f} | {flop / c / 1e6:.1f}" if c else "– | –"
+            cu_cells = f"{cu:.1f} | {flop / cu / 1e6:.1f}" if cu else "– | –"
+            speed = f"{b / c:.2f}×" if c else "–"
+            vs_cu = f"{c / cu:.2f}×" if c and cu else "–"
+            lines.append(f"| {r['shape']} | {r['dtype']} | {tc_cells} | {b:.1f} | {flop / b / 1e6:.1f} | {d:.1f} | {cu_cells} | {speed} | {vs_cu} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if len(sys.argv) > 3:

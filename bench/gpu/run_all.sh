@@ -22,7 +22,8 @@
 #   BUDGET_S=570      wall-clock budget of this invocation; a step gets min(its timeout, what is left
 #                     minus RESERVE_S=20) and is skipped when that is under MIN_STEP_S=30
 #   REFLEX_RUNS="pi0 pi05 smolvla pi0_n1 pi0_f32"   in this order; the table needs the first three;
-#                     also pi0_unfused (reflex-kernels off) and pi0_nocapture (loop not a CUDA graph)
+#                     also pi0_unfused (reflex-kernels off), pi0_n1_notc / pi0_notc (no tensor-core
+#                     GEMM and attention) and pi0_nocapture (loop not a CUDA graph)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
 #   RX_CHUNKS=20 RX_WARMUP=3 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
@@ -208,9 +209,12 @@ stage_reflex() {
             pi0_f32) want=$T_PI0_F32; args="--random pi0 --dtype f32 --window 1 --windows 1" ;;
             # The same as pi0_n1 with reflex-kernels' plain burn ops: fused vs unfused.
             pi0_unfused) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --unfused" ;;
+            # The same as pi0_n1 / pi0 without the tensor-core GEMM and attention: their A/B.
+            pi0_n1_notc) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-tensor-cores" ;;
+            pi0_notc) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --no-tensor-cores" ;;
             # The same as pi0_n1 with the loop run op by op instead of replayed as a CUDA graph.
             pi0_nocapture) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_nocapture)"; continue ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi

@@ -55,6 +55,11 @@ pub struct BenchArgs {
     /// unfused comparison on the GPU; the CPU always runs the plain ops).
     #[arg(long)]
     pub unfused: bool,
+    /// Turn reflex-kernels' tensor-core kernels off: burn's autotuned matmul for every
+    /// projection and the FFMA attention kernel (an end-to-end A/B on the GPU; the CPU never
+    /// runs them).
+    #[arg(long)]
+    pub no_tensor_cores: bool,
     /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
@@ -212,6 +217,8 @@ pub struct BenchReport {
     pub hz: f64,
     /// Simulated seconds per scheduling cell.
     pub sim_seconds: f64,
+    /// Whether reflex-kernels' tensor-core kernels were on (`--no-tensor-cores` turns them off).
+    pub tensor_cores: bool,
 }
 
 /// Runs the command.
@@ -246,6 +253,7 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     let device = args.device.device()?;
     // Before loading: fused weights are packed at load.
     reflex_kernels::set_fused(!args.unfused);
+    reflex_kernels::set_tensor_cores(!args.no_tensor_cores);
     let (setup, model) = match &args.random {
         Some(name) => Setup::random(name, args.weights_seed, &device, args.dtype)?,
         None => {
@@ -419,6 +427,7 @@ fn go<M: StreamingModel + 'static>(
         chunk_sweep,
         hz: args.hz,
         sim_seconds: args.sim_seconds,
+        tensor_cores: !args.no_tensor_cores,
     })
 }
 
