@@ -395,7 +395,10 @@ mod tests {
     fn defines_name_every_parameter_the_kernel_reads() {
         let p = TcGemmPlan::new([51, 1024, 4096], 4096, 1024, true, false, H100_SMS).unwrap();
         let text = p.defines();
-        let kernel = include_str!("kernels/gemm_tc.cu");
+        let kernel = concat!(
+            include_str!("kernels/tc_common.cuh"),
+            include_str!("kernels/gemm_tc.cu")
+        );
         for name in [
             "BM", "BN", "BK", "WM", "WN", "STAGES", "M", "N", "K", "LDA", "LDB", "KSPLIT",
             "SPLITS", "HAS_BIAS", "F16",
@@ -465,7 +468,10 @@ mod tests {
     #[test]
     fn attention_defines_name_every_parameter_the_kernel_reads() {
         let text = pi0_attention(611).defines();
-        let kernel = include_str!("kernels/attention_tc.cu");
+        let kernel = concat!(
+            include_str!("kernels/tc_common.cuh"),
+            include_str!("kernels/attention_tc.cu")
+        );
         for name in [
             "HD", "HDP", "G", "TQ", "TK", "KVH", "BATCH", "QS0", "QS1", "QS2", "KS0", "KS1", "KS2",
             "VS0", "VS1", "VS2", "HAS_MASK", "MASK_T", "MASK_BS", "PER", "SPLITS", "F16",

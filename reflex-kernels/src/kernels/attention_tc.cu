@@ -15,9 +15,6 @@
 // MASK_T (its element type), MASK_BS (its batch stride, 0 = one mask for all), PER (keys per
 // split), SPLITS, F16 (0 = bf16). Head rows must be 16-byte aligned (the host checks).
 
-typedef unsigned short u16;
-typedef unsigned int u32;
-
 #define ROWS (TQ * G)
 #define BR 64
 #define KT 16
@@ -30,48 +27,6 @@ static_assert(HD % 8 == 0 && HDP % 64 == 0 && HDP >= HD, "16-byte head rows, 128
 static_assert(BR * HDP * 2 + 2 * KT * HDP * 2 <= 48 * 1024, "static shared memory");
 
 __device__ __forceinline__ u32 swz(u32 r, u32 c) { return c ^ (r & 7); }
-
-__device__ __forceinline__ u32 smem_addr(const void* p) {
-    return (u32)__cvta_generic_to_shared(p);
-}
-
-__device__ __forceinline__ void cp_async16(u32 dst, const void* src, bool valid) {
-    u32 n = valid ? 16 : 0;
-    asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(dst), "l"(src), "r"(n));
-}
-
-__device__ __forceinline__ u32 pack2(float lo, float hi) {
-    u32 r;
-#if F16
-    asm("cvt.rn.f16x2.f32 %0, %1, %2;\n" : "=r"(r) : "f"(hi), "f"(lo));
-#else
-    asm("cvt.rn.bf16x2.f32 %0, %1, %2;\n" : "=r"(r) : "f"(hi), "f"(lo));
-#endif
-    return r;
-}
-
-__device__ __forceinline__ void mma16816(float* d, const u32* a, u32 b0, u32 b1) {
-#if F16
-    asm volatile("mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 "
-#else
-    asm volatile("mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 "
-#endif
-                 "{%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};\n"
-                 : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
-                 : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
-}
-
-__device__ __forceinline__ void ldsm_x4(u32* r, u32 addr) {
-    asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
-                 : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
-                 : "r"(addr));
-}
-
-__device__ __forceinline__ void ldsm_x4_t(u32* r, u32 addr) {
-    asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
-                 : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
-                 : "r"(addr));
-}
 
 // grid (split, row block, batch·KVH), 128 threads. `part` holds SPLITS × [batch·KVH, ROWS, HD]
 // f32 accumulators, then SPLITS × [batch·KVH, ROWS, 2] (max, sum); `out` is [B, TQ, H, HD].

@@ -7,7 +7,10 @@ use cubecl::server::Handle;
 use super::precompiled::Precompiled;
 use crate::tc_plan::TcAttentionPlan;
 
-const BODY: &str = include_str!("attention_tc.cu");
+const BODY: &str = concat!(
+    include_str!("tc_common.cuh"),
+    include_str!("attention_tc.cu")
+);
 
 /// Attention per `plan` into `out` (contiguous `[B, Tq, H, hd]`). `q`, `k`, `v` are 16-bit
 /// buffers with the plan's strides; `mask` the plan's mask buffer, if it has one; `partials` an

@@ -11,9 +11,6 @@
 // and 16-byte aligned operands (the host checks); rows and columns past M, N, K are zero-filled
 // on load and never stored.
 
-typedef unsigned short u16;
-typedef unsigned int u32;
-
 #define THREADS ((BM / WM) * (BN / WN) * 32)
 #define MT (WM / 16)
 #define NT (WN / 8)
@@ -32,35 +29,6 @@ __device__ __forceinline__ u32 swz_a(u32 r, u32 c) {
     return ACH >= 8 ? (c ^ (r & 7)) : (c ^ ((r >> 1) & 3));
 }
 __device__ __forceinline__ u32 swz_b(u32 r, u32 c) { return c ^ (r & 7); }
-
-__device__ __forceinline__ u32 smem_addr(const void* p) {
-    return (u32)__cvta_generic_to_shared(p);
-}
-
-__device__ __forceinline__ void cp_async16(u32 dst, const void* src, bool valid) {
-    u32 n = valid ? 16 : 0;
-    asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(dst), "l"(src), "r"(n));
-}
-
-__device__ __forceinline__ u32 pack2(float lo, float hi) {
-    u32 r;
-#if F16
-    asm("cvt.rn.f16x2.f32 %0, %1, %2;\n" : "=r"(r) : "f"(hi), "f"(lo));
-#else
-    asm("cvt.rn.bf16x2.f32 %0, %1, %2;\n" : "=r"(r) : "f"(hi), "f"(lo));
-#endif
-    return r;
-}
-
-__device__ __forceinline__ float to_f32(u16 h) {
-#if F16
-    float f;
-    asm("cvt.f32.f16 %0, %1;\n" : "=f"(f) : "h"(h));
-    return f;
-#else
-    return __uint_as_float(((u32)h) << 16);
-#endif
-}
 
 extern "C" __global__ void __launch_bounds__(THREADS, 1)
     reflex_gemm_tc(const u16* __restrict__ A, const u16* __restrict__ B,
@@ -135,39 +103,24 @@ extern "C" __global__ void __launch_bounds__(THREADS, 1)
                 const u32 r = warp_m * WM + mi * 16 + (lane & 15);
                 const u32 c = kk * 2 + (lane >> 4);
                 const u32 addr = smem_addr(&a_s[r * BK + swz_a(r, c) * 8]);
-                asm volatile(
-                    "ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
-                    : "=r"(af[mi][0]), "=r"(af[mi][1]), "=r"(af[mi][2]), "=r"(af[mi][3])
-                    : "r"(addr));
+                ldsm_x4(af[mi], addr);
             }
 #pragma unroll
             for (int nj = 0; nj < NT / 2; ++nj) {
                 const u32 r = kk * 16 + (lane & 15);
                 const u32 c = (warp_n * WN + nj * 16) / 8 + (lane >> 4);
                 const u32 addr = smem_addr(&b_s[r * BN + swz_b(r, c) * 8]);
-                asm volatile(
-                    "ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
-                    : "=r"(bf[2 * nj][0]), "=r"(bf[2 * nj][1]), "=r"(bf[2 * nj + 1][0]),
-                      "=r"(bf[2 * nj + 1][1])
-                    : "r"(addr));
+                u32 r4[4];
+                ldsm_x4_t(r4, addr);
+                bf[2 * nj][0] = r4[0];
+                bf[2 * nj][1] = r4[1];
+                bf[2 * nj + 1][0] = r4[2];
+                bf[2 * nj + 1][1] = r4[3];
             }
 #pragma unroll
             for (int mi = 0; mi < MT; ++mi)
 #pragma unroll
-                for (int ni = 0; ni < NT; ++ni) {
-#if F16
-                    asm volatile(
-                        "mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 "
-#else
-                    asm volatile(
-                        "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 "
-#endif
-                        "{%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};\n"
-                        : "+f"(acc[mi][ni][0]), "+f"(acc[mi][ni][1]), "+f"(acc[mi][ni][2]),
-                          "+f"(acc[mi][ni][3])
-                        : "r"(af[mi][0]), "r"(af[mi][1]), "r"(af[mi][2]), "r"(af[mi][3]),
-                          "r"(bf[ni][0]), "r"(bf[ni][1]));
-                }
+                for (int ni = 0; ni < NT; ++ni) mma16816(acc[mi][ni], af[mi], bf[ni][0], bf[ni][1]);
         }
     }
     asm volatile("cp.async.wait_group 0;\n" ::);

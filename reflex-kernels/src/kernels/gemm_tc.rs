@@ -6,7 +6,7 @@ use cubecl::server::Handle;
 use super::precompiled::Precompiled;
 use crate::tc_plan::TcGemmPlan;
 
-const BODY: &str = include_str!("gemm_tc.cu");
+const BODY: &str = concat!(include_str!("tc_common.cuh"), include_str!("gemm_tc.cu"));
 
 /// `out = x·w (+ bias)` per `plan`. `x`, `w`, `bias` and `out` are 16-bit buffers laid out as
 /// the plan says (rows of `lda`/`ldb` elements, 16-byte aligned); `out` is `[M, N]` contiguous.
