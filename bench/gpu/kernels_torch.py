@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 DYN, EXPERT, VLM, EXPERT_MLP, VLM_MLP = 51, 1024, 2048, 4096, 16384
-HEADS, HEAD_DIM, FRAME = 8, 256, 2 * 256 + 48
+HEADS, KV_HEADS, HEAD_DIM, FRAME = 8, 1, 256, 2 * 256 + 48
 SIGLIP, SIGLIP_MLP, IMAGE_TOKENS = 1152, 4304, 2 * 256
 # kernel-bench's GEMM_SHAPES (reflex-kernels/src/bin/shared/mod.rs): (what, M, K, N)
 GEMM_SHAPES = [
@@ -25,11 +25,11 @@ GEMM_SHAPES = [
     ("projector", IMAGE_TOKENS, SIGLIP, VLM),
     ("vlm q/o", FRAME, VLM, HEADS * HEAD_DIM),
     ("vlm k/v", FRAME, VLM, HEAD_DIM),
-    ("vlm qkv", FRAME, VLM, (HEADS + 2) * HEAD_DIM),
+    ("vlm qkv", FRAME, VLM, (HEADS + 2 * KV_HEADS) * HEAD_DIM),
     ("vlm gate_up", FRAME, VLM, 2 * VLM_MLP),
     ("vlm down", FRAME, VLM_MLP, VLM),
     ("expert q", DYN, EXPERT, HEADS * HEAD_DIM),
-    ("expert qkv", DYN, EXPERT, (HEADS + 2) * HEAD_DIM),
+    ("expert qkv", DYN, EXPERT, (HEADS + 2 * KV_HEADS) * HEAD_DIM),
     ("expert k/v", DYN, EXPERT, HEAD_DIM),
     ("expert o", DYN, HEADS * HEAD_DIM, EXPERT),
     ("expert gate_up", DYN, EXPERT, 2 * EXPERT_MLP),

@@ -25,13 +25,15 @@
 #                     also pi0_unfused (reflex-kernels off), pi0_n1_notc / pi0_notc (no tensor-core
 #                     GEMM and attention) and pi0_nocapture (loop not a CUDA graph)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
-#   RX_CHUNKS=20 RX_WARMUP=3 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
+#   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
+#                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
 #   LEROBOT_COMPILE_S=240   the compile stage's limit; it runs only if this many seconds (+30) are
 #                           left of the budget; 0 turns it off
 #   T_SELFTEST_FULL=180   reflex selftest of full-size PI0 (the selftest stage)
 #   T_SELFTEST=120   reflex selftest of the tiny models (the selftest stage)
-#   T_KSELFTEST=$T_SELFTEST T_KBENCH=150 T_KTORCH=90 KBENCH_ARGS=""   the kernels stage (0: skip a step)
+#   T_KSELFTEST=240 T_KBENCH=300 T_KTORCH=90 KBENCH_ARGS=""   the kernels stage (0: skip a step;
+#                     first-use compilation through NVRTC is most of it: --quick took over 110 s)
 #   BIN=/tmp/reflex-bin  STASH=.gpu-out (empty: no copy)  GPU_INDEX=0  MEM_POLL_MS=200
 set -u
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -52,7 +54,7 @@ T_SMOLVLA=${T_SMOLVLA:-150}
 T_PI0_N1=${T_PI0_N1:-120}
 T_PI0_F32=${T_PI0_F32:-150}
 RX_CHUNKS=${RX_CHUNKS:-20}
-RX_WARMUP=${RX_WARMUP:-3}
+RX_WARMUP=${RX_WARMUP:-12}
 RX_SWEEP=${RX_SWEEP:-10}
 RX_EXTRA=${RX_EXTRA:-}
 LEROBOT_MODELS=${LEROBOT_MODELS:-"pi0 pi05 smolvla pi0_n10"}
@@ -62,9 +64,9 @@ LEROBOT_SPLIT=${LEROBOT_SPLIT:-10}
 T_LEROBOT=${T_LEROBOT:-180}
 LEROBOT_COMPILE_S=${LEROBOT_COMPILE_S:-240}
 T_SELFTEST=${T_SELFTEST:-120}
-T_KSELFTEST=${T_KSELFTEST:-$T_SELFTEST}
+T_KSELFTEST=${T_KSELFTEST:-240}
 T_SELFTEST_FULL=${T_SELFTEST_FULL:-180}
-T_KBENCH=${T_KBENCH:-150}
+T_KBENCH=${T_KBENCH:-300}
 T_KTORCH=${T_KTORCH:-90}
 KBENCH_ARGS=${KBENCH_ARGS:-}
 export PYTHONUNBUFFERED=1 RUST_BACKTRACE=1 TORCHINDUCTOR_CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-/tmp/inductor}

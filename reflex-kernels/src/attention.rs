@@ -1,4 +1,5 @@
-//! Attention of the dynamic queries over the merged buffer.
+//! Attention on the GPU kernels: the dynamic queries over the merged buffer, the prefix encodes and
+//! SigLIP's encoder.
 
 use burn::prelude::*;
 
@@ -10,10 +11,14 @@ use crate::{KernelError, reference};
 /// softmax in f32). `masked` is burn's convention, **`true` = masked out**, as
 /// `reflex_cache::mask_tensor` produces it.
 ///
-/// CUDA (`hd` a multiple of 32, at most 512; a mask shared by the heads): a split-K flash-decoding kernel — one cube per
-/// (query token, KV head, key split), one plane per query head of the group, scores, online
-/// softmax and `P·V` all in f32 — and a combine kernel when the keys were split. K/V are read
-/// once per query token for the whole head group (1 KV head for 8 query heads in Pi0).
+/// CUDA, a mask shared by the heads:
+/// - bf16/f16 with `hd` a multiple of 8 up to 256 (tensor cores on, sm_80+): the tensor-core
+///   kernel (`kernels/attention_tc.cu`): a KV head's (token, head) rows as one mma problem,
+///   f32 scores and online softmax, head dims zero-padded to a multiple of 64;
+/// - otherwise with `hd` a multiple of 32, at most 512: the FFMA flash-decoding kernel — one
+///   cube per (query token, KV head, key split), one plane per query head of the group, all in
+///   f32 — and a combine kernel when the keys were split.
+///
 /// Elsewhere, or for other head dims: [`reference::attention`].
 ///
 /// # Shapes
@@ -66,7 +71,8 @@ pub fn dynamic_attention(
     #[cfg(feature = "cuda")]
     if crate::switch::use_kernel(&q)
         && (crate::cube::attention_supported(&q)
-            || (crate::cube::is_cuda(&device)
+            || (crate::switch::tensor_cores_enabled()
+                && crate::cube::tensor_core_device(&device)
                 && crate::tc_plan::attention_tensor_cores(q.dtype(), hd)))
         && masked.is_none_or(|m| m.dims()[1] == 1)
     {

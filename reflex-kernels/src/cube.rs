@@ -14,11 +14,11 @@ fn rows_cols<const R: usize>(dims: &[usize; R]) -> (usize, usize) {
     (rows, cols)
 }
 
-/// Whether a cubecl device runs CUDA (the hand-written tensor-core kernels are CUDA C++; cubecl's
-/// CPU runtime, in local checks, cannot load them).
-pub(crate) fn is_cuda(device: &Device) -> bool {
+/// Whether a cubecl device runs the hand-written tensor-core kernels
+/// ([`crate::kernels::precompiled::tensor_core_client`]).
+pub(crate) fn tensor_core_device(device: &Device) -> bool {
     match device.as_dispatch() {
-        DispatchDevice::Cube(d) => d.client().name() == "cuda",
+        DispatchDevice::Cube(d) => crate::kernels::precompiled::tensor_core_client(&d.client()),
         #[allow(unreachable_patterns)]
         _ => false,
     }
@@ -154,6 +154,10 @@ pub(crate) fn merge_gather(
 pub(crate) fn matmul(x: Tensor<2>, w: Tensor<2>, tuned: bool) -> Tensor<2> {
     let y = <Dispatch as FusedOps>::matmul(x.into_dispatch(), w.into_dispatch(), tuned);
     Tensor::from_dispatch(y)
+}
+
+pub(crate) fn contiguous<const R: usize>(x: Tensor<R>) -> Tensor<R> {
+    Tensor::from_dispatch(<Dispatch as FusedOps>::contiguous(x.into_dispatch()))
 }
 
 pub(crate) fn linear(x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {

@@ -1,7 +1,8 @@
 //! The projection GEMM: [`linear`], what the models call for every `Linear`, and [`matmul`]
 //! with an explicit strategy, the A/B the GEMM benchmark needs.
 //!
-//! On CUDA with bf16/f16 operands both run the tensor-core GEMM (`kernels/gemm_tc.cu`:
+//! On CUDA with bf16/f16 operands [`linear`] runs the tensor-core GEMM (and [`matmul`] with
+//! [`GemmStrategy::TensorCore`]) (`kernels/gemm_tc.cu`:
 //! mma.sync with a cp.async pipeline, split-K for the expert's few rows, the bias added before
 //! the one rounding). burn's autotuned cubecl matmul measured 2.3-8.9× cuBLAS's time on our
 //! projection shapes (`bench/gpu/RESULTS.md` §0b); cubek's default strategy, what burn runs
@@ -102,6 +103,18 @@ pub fn linear<const R: usize>(lin: &Linear, x: Tensor<R>) -> Tensor<R> {
     lin.forward(x)
 }
 
+/// `w` stored row-major, for a weight about to serve many GEMMs: on a kernel device with fused
+/// kernels on, a contiguous copy when `w` is a view (the loader's transposed checkpoint
+/// matrices), so [`linear`] reads it in place instead of copying it on every call. Elsewhere `w`
+/// as it is, so CPU layouts (and bits) do not change.
+pub fn row_major_weight<const R: usize>(w: Tensor<R>) -> Tensor<R> {
+    #[cfg(feature = "cuda")]
+    if crate::switch::use_kernel(&w) {
+        return crate::cube::contiguous(w);
+    }
+    w
+}
+
 /// Whether the tensor-core GEMM takes `x·w (+ bias)`: one 16-bit dtype for all, same device,
 /// matching inner dims, `K` and `N` multiples of 8 (16-byte row copies).
 #[cfg(feature = "cuda")]
@@ -117,11 +130,13 @@ fn tensor_core_fits<const R: usize>(
         && w.dtype() == dt
         && bias.is_none_or(|b| b.dtype() == dt && b.dims() == [n])
         && x.dims()[R - 1] == k
+        && k > 0
+        && n > 0
         && k.is_multiple_of(8)
         && n.is_multiple_of(8)
         && x.dims().iter().all(|&d| d > 0)
         && w.device() == x.device()
-        && crate::cube::is_cuda(&x.device())
+        && crate::cube::tensor_core_device(&x.device())
 }
 
 #[cfg(test)]
@@ -150,6 +165,7 @@ mod tests {
     #[test]
     fn linear_on_cpu_is_burns_linear_bitwise() {
         use burn::nn::LinearConfig;
+        use burn::tensor::DType;
         let xv: Vec<f32> = (0..2 * 5 * 16).map(|i| (i as f32 * 0.37).sin()).collect();
         for device in devices() {
             for bias in [false, true] {
@@ -159,6 +175,30 @@ mod tests {
                 assert_eq!(y.dims(), [2, 5, 8]);
                 assert_eq!(bits(y), bits(lin.forward(x)));
             }
+        }
+        // bf16 (flex; ndarray has none): still burn's Linear, bit for bit.
+        let device = Device::flex();
+        let lin = LinearConfig::new(16, 8).init(&device);
+        let lin = Linear {
+            weight: burn::module::Param::from_tensor(lin.weight.val().cast(DType::BF16)),
+            bias: lin
+                .bias
+                .map(|b| burn::module::Param::from_tensor(b.val().cast(DType::BF16))),
+        };
+        let x = tensor(&xv, [2, 5, 16], &device).cast(DType::BF16);
+        let y = linear(&lin, x.clone());
+        assert_eq!(y.dtype(), DType::BF16);
+        assert_eq!(bits(y), bits(lin.forward(x)));
+    }
+
+    #[test]
+    fn row_major_weight_on_cpu_keeps_the_values() {
+        let wv: Vec<f32> = (0..12).map(|i| i as f32).collect();
+        for device in devices() {
+            let w = tensor(&wv, [3, 4], &device).swap_dims(0, 1);
+            let kept = row_major_weight(w.clone());
+            assert_eq!(kept.dims(), [4, 3]);
+            assert_eq!(bits(kept), bits(w));
         }
     }
 

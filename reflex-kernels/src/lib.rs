@@ -24,8 +24,8 @@
 //! | [`rms_norm`] | FlashNorm: one cube per row, f32 sum of squares (plane sum + shared memory), second read from L1, Gemma `(1+w)` or Llama `w` gain | reflex-norm `RmsNorm` |
 //! | [`adaptive_norm`] | the same kernel with `(1+scale)·…+shift` rows, read in place from the modulation buffer | reflex-norm `AdaptiveRmsNorm` body |
 //! | [`fused_adaptive_norm`] | FusedAdaLN: a split-K GEMV for `cond·W+b` (f32 accumulation) + the adaptive norm reading its output, gate returned as a view | `AdaptiveRmsNorm::forward` |
-//! | [`PackedQkv`] | Q/K/V weights packed at load, one matmul, Q/K/V as zero-copy head views | three `Linear`s |
-//! | [`PackedGateUp`], [`glu`] | gate/up packed, one matmul, one elementwise `act(gate)·up` kernel over the two column halves (GeGLU tanh / SwiGLU) | reflex-models' `GatedMlp` |
+//! | [`PackedQkv`] | Q/K/V weights packed at load, one GEMM ([`linear`]), Q/K/V as zero-copy head views | three `Linear`s |
+//! | [`PackedGateUp`], [`glu`] | gate/up packed, one GEMM ([`linear`]), one elementwise `act(gate)·up` kernel over the two column halves (GeGLU tanh / SwiGLU) | reflex-models' `GatedMlp` |
 //! | [`gated_residual`] | one elementwise kernel `x + y·gate`, gate one row per batch or one for all | reflex-models' `gated_residual` |
 //! | [`rope`] | rotate-half RoPE in one kernel, reading strided head views | reflex-cache `apply_rotate_half` |
 //! | [`merge_gather`] | ring rows → merged buffer in logical order, keys rotated, values copied, in place, one kernel per layer for K and V | reflex-cache's merge (slice, rotate, `slice_assign` per run) |
@@ -101,7 +101,7 @@ pub mod ops;
 
 pub use attention::dynamic_attention;
 pub use error::KernelError;
-pub use gemm::{GemmStrategy, linear, matmul};
+pub use gemm::{GemmStrategy, linear, matmul, row_major_weight};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
 pub use merge::{GatherPlan, GatherRun, merge_gather};
 pub use norm::{adaptive_norm, fused_adaptive_norm, rms_norm};

@@ -86,6 +86,9 @@ pub trait FusedOps: Backend {
     /// (`tuned`) or with cubek's default strategy.
     fn matmul(x: FloatTensor<Self>, w: FloatTensor<Self>, tuned: bool) -> FloatTensor<Self>;
 
+    /// `x` (any rank) laid out contiguously (row-major), copied only when it is not.
+    fn contiguous(x: FloatTensor<Self>) -> FloatTensor<Self>;
+
     /// Tensor-core GEMM `x·w`: `x` `[M, K]`, `w` `[K, N]`, both bf16 or both f16, `K` and `N`
     /// multiples of 8 (the caller checks) → `[M, N]`; f32 accumulation, one rounding at the end.
     fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self>;

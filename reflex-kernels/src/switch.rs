@@ -25,7 +25,8 @@ pub fn fused_enabled() -> bool {
 /// Whether the hand-written tensor-core kernels run on CUDA in bf16/f16 (on by default; with
 /// fused kernels off they never do): [`crate::linear`]'s GEMM and [`crate::dynamic_attention`]'s
 /// mma kernel. Off, projections run burn's `Linear` (burn's autotuned matmul) and attention the
-/// FFMA flash-decoding kernel: the end-to-end A/B of both.
+/// FFMA flash-decoding kernel (head dims that are multiples of 32; the reference otherwise, e.g.
+/// SigLIP's 72): the end-to-end A/B of both.
 pub fn set_tensor_cores(enabled: bool) {
     TENSOR_CORES.store(enabled, Ordering::Relaxed);
 }

@@ -168,15 +168,17 @@ impl TcGemmPlan {
     }
 }
 
-/// Whether attention over `dtype` tensors of head dim `head_dim` runs the tensor-core kernel
-/// (given heads that KV heads divide, which the public function checks): 16-bit, enabled
-/// ([`crate::set_tensor_cores`]), a head dim the kernel pads (a multiple of 8 up to 256).
+/// Whether the attention kernel takes `dtype` tensors of head dim `head_dim` (given heads that
+/// KV heads divide, which the public function checks): 16-bit, and a head dim it pads (a
+/// multiple of 8 up to 256). The callers also check the switch and the device.
 pub fn attention_tensor_cores(dtype: burn::tensor::DType, head_dim: usize) -> bool {
     use burn::tensor::DType;
-    matches!(dtype, DType::BF16 | DType::F16)
-        && crate::switch::tensor_cores_enabled()
-        && head_dim.is_multiple_of(8)
-        && (8..=256).contains(&head_dim)
+    matches!(dtype, DType::BF16 | DType::F16) && attention_head_dim(head_dim)
+}
+
+/// Head dims the attention kernel pads to its tile width.
+fn attention_head_dim(head_dim: usize) -> bool {
+    head_dim.is_multiple_of(8) && (8..=256).contains(&head_dim)
 }
 
 /// Rows (query token × group head pairs) of one attention CTA.
@@ -230,8 +232,7 @@ impl TcAttentionPlan {
         f16: bool,
         sms: usize,
     ) -> Option<Self> {
-        let fits = head_dim.is_multiple_of(8)
-            && (8..=256).contains(&head_dim)
+        let fits = attention_head_dim(head_dim)
             && kv_heads > 0
             && heads % kv_heads == 0
             && batch * tq * tk > 0
@@ -328,6 +329,23 @@ mod tests {
 
     const H100_SMS: usize = 132;
 
+    /// The names a kernel text's `#if !defined(…)` guard requires, in order.
+    fn required(kernel: &str) -> Vec<String> {
+        kernel
+            .split("!defined(")
+            .skip(1)
+            .map(|rest| rest.split(')').next().unwrap().to_string())
+            .collect()
+    }
+
+    /// The names `defines` writes, in order.
+    fn defined(defines: &str) -> Vec<String> {
+        defines
+            .lines()
+            .map(|l| l.split_whitespace().nth(1).unwrap().to_string())
+            .collect()
+    }
+
     /// Every split runs at least one K tile, and the splits cover K exactly once.
     fn check_cover(p: &TcGemmPlan) {
         assert_eq!(p.ksplit % p.tile.bk, 0);
@@ -392,20 +410,15 @@ mod tests {
     }
 
     #[test]
-    fn defines_name_every_parameter_the_kernel_reads() {
+    fn defines_are_exactly_what_the_gemm_kernel_requires() {
         let p = TcGemmPlan::new([51, 1024, 4096], 4096, 1024, true, false, H100_SMS).unwrap();
         let text = p.defines();
-        let kernel = concat!(
-            include_str!("kernels/tc_common.cuh"),
-            include_str!("kernels/gemm_tc.cu")
-        );
-        for name in [
-            "BM", "BN", "BK", "WM", "WN", "STAGES", "M", "N", "K", "LDA", "LDB", "KSPLIT",
-            "SPLITS", "HAS_BIAS", "F16",
-        ] {
-            assert!(text.contains(&format!("#define {name} ")), "{name}");
-            assert!(kernel.contains(name), "the kernel never reads {name}");
-        }
+        let mut want = required(include_str!("kernels/gemm_tc.cu"));
+        let mut got = defined(&text);
+        assert!(!want.is_empty(), "the kernel's guard is gone");
+        want.sort();
+        got.sort();
+        assert_eq!(got, want);
         assert!(text.contains("#define SPLITS 8\n") && text.contains("#define HAS_BIAS 1\n"));
     }
 
@@ -466,18 +479,14 @@ mod tests {
     }
 
     #[test]
-    fn attention_defines_name_every_parameter_the_kernel_reads() {
+    fn defines_are_exactly_what_the_attention_kernel_requires() {
         let text = pi0_attention(611).defines();
-        let kernel = concat!(
-            include_str!("kernels/tc_common.cuh"),
-            include_str!("kernels/attention_tc.cu")
-        );
-        for name in [
-            "HD", "HDP", "G", "TQ", "TK", "KVH", "BATCH", "QS0", "QS1", "QS2", "KS0", "KS1", "KS2",
-            "VS0", "VS1", "VS2", "HAS_MASK", "MASK_T", "MASK_BS", "PER", "SPLITS", "F16",
-        ] {
-            assert!(text.contains(&format!("#define {name} ")), "{name}");
-            assert!(kernel.contains(name), "the kernel never reads {name}");
-        }
+        let mut want = required(include_str!("kernels/attention_tc.cu"));
+        let mut got = defined(&text);
+        assert!(!want.is_empty(), "the kernel's guard is gone");
+        want.sort();
+        got.sort();
+        assert_eq!(got, want);
+        assert!(text.contains("#define MASK_T unsigned char\n"));
     }
 }

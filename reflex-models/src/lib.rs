@@ -52,8 +52,9 @@
 //! Masks come from `reflex-cache`'s rule table ([`pi0::masks`]) and reach the attention in
 //! burn's convention through `reflex_cache::mask_tensor` (the one place it flips); positions from
 //! `reflex_cache::positions` (`cumsum(valid) − 1`; a pad takes the previous position, clamped at
-//! 0). Attention is one function ([`nn::attention::attention`]): `q·k·hd^-0.5` in the activation
-//! dtype, f32 softmax (masked scores filled with LeRobot's `-2.3819763e38`), K/V expanded to the
+//! 0). Attention is one function ([`nn::attention::attention`], reached through
+//! `reflex_kernels::dynamic_attention`, which runs it on CPU and fused kernels on CUDA):
+//! `q·k·hd^-0.5` in the activation dtype, f32 softmax (masked scores filled with LeRobot's `-2.3819763e38`), K/V expanded to the
 //! query heads (head `h` uses KV head `h / (H/KV)`). The compute dtype is read off the loaded
 //! attention output projection (`reflex_norm::compute_dtype_of`); activations run in it, norm
 //! statistics in f32 (`reflex-norm`), activation functions in f32.

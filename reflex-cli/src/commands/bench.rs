@@ -217,7 +217,8 @@ pub struct BenchReport {
     pub hz: f64,
     /// Simulated seconds per scheduling cell.
     pub sim_seconds: f64,
-    /// Whether reflex-kernels' tensor-core kernels were on (`--no-tensor-cores` turns them off).
+    /// Whether reflex-kernels' tensor-core kernels could run: on `cuda` with fused kernels and
+    /// without `--no-tensor-cores` (they also need bf16/f16).
     pub tensor_cores: bool,
 }
 
@@ -427,7 +428,7 @@ fn go<M: StreamingModel + 'static>(
         chunk_sweep,
         hz: args.hz,
         sim_seconds: args.sim_seconds,
-        tensor_cores: !args.no_tensor_cores,
+        tensor_cores: args.device == DeviceArg::Cuda && !args.unfused && !args.no_tensor_cores,
     })
 }
 

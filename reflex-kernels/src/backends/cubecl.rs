@@ -17,7 +17,9 @@ use cubecl::ir::ElemType;
 use crate::GluActivation;
 use crate::kernels::attention::AttentionShape;
 use crate::kernels::norm::{MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, RowNorm};
-use crate::kernels::{attention_tc, elementwise, gemm_tc, gemv, merge, pick_vector, poison};
+use crate::kernels::{
+    attention_tc, elementwise, gemm_tc, gemv, merge, pick_vector, poison, precompiled,
+};
 use crate::ops::FusedOps;
 use crate::tc_plan::{TcAttentionPlan, TcGemmPlan};
 
@@ -44,16 +46,32 @@ fn inner_unit(t: CubeTensor) -> CubeTensor {
     }
 }
 
-/// `t` (rank 2) as rows the tensor-core GEMM reads: inner stride 1, a row stride and byte
-/// offset that keep every row 16-byte aligned; a contiguous copy otherwise.
+/// Whether every stride of `t` but the last (any, for a dim of size 1) and its byte offset keep
+/// its rows 16-byte aligned (16-bit elements).
+fn rows_16b(t: &CubeTensor) -> bool {
+    let d = t.meta.shape();
+    let s = t.meta.strides();
+    let n = d.num_dims();
+    (0..n.saturating_sub(1)).all(|i| d[i] == 1 || s[i].is_multiple_of(8))
+        && offset_elems(t).is_multiple_of(8)
+}
+
+/// `t` (rank 2) as rows the tensor-core GEMM reads: inner stride 1, rows that do not overlap
+/// (a row stride of at least the width), 16-byte aligned; a contiguous copy otherwise.
 fn row_major_16b(t: CubeTensor) -> CubeTensor {
     let t = inner_unit(t);
-    let (_, _, stride) = rows_of(&t);
-    if stride.is_multiple_of(8) && offset_elems(&t).is_multiple_of(8) {
+    let (rows, cols, stride) = rows_of(&t);
+    if rows_16b(&t) && (rows <= 1 || stride >= cols) {
         t
     } else {
         into_contiguous(t)
     }
+}
+
+/// An f32 workspace of `len` elements (NaN-filled while [`crate::switch::poison_outputs`] is on,
+/// so a split that leaves part of it unwritten fails the self-test).
+fn workspace(like: &CubeTensor, len: usize) -> CubeTensor {
+    empty_like(like, vec![len], DType::F32)
 }
 
 /// Rows of a rank-2 view with inner stride 1: `(rows, cols, row stride)`.
@@ -209,6 +227,10 @@ impl FusedOps for CubeBackend {
         // Both strategies launch for any float layout (cubek makes the operands contiguous
         // when it must); an error here is a cubek bug, not an input the caller can fix.
         matmul::matmul(x, w, None, strategy, dtype).expect("cubek matmul launch")
+    }
+
+    fn contiguous(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        into_contiguous(x)
     }
 
     fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self> {
@@ -380,24 +402,12 @@ fn linear(x: CubeTensor, w: CubeTensor, bias: Option<CubeTensor>) -> CubeTensor 
     let (m, k, lda) = rows_of(&x);
     let (_, n, ldb) = rows_of(&w);
     let client = x.client.clone();
-    let sms = client
-        .properties()
-        .hardware
-        .num_streaming_multiprocessors
-        .unwrap_or(132) as usize;
+    let sms = precompiled::sms(&client);
     let f16 = x.dtype == DType::F16;
     let plan = TcGemmPlan::new([m, n, k], lda, ldb, bias.is_some(), f16, sms)
         .expect("linear: K and N are multiples of 8 and the layouts were made to fit");
     let out = empty_like(&x, vec![m, n], x.dtype);
-    // Fully written by the splits: no poison needed.
-    let workspace = (plan.splits > 1).then(|| {
-        empty_device_contiguous_dtype(
-            client.clone(),
-            x.device.clone(),
-            vec![plan.splits, m, n].into(),
-            DType::F32,
-        )
-    });
+    let workspace = (plan.splits > 1).then(|| workspace(&x, plan.splits * m * n));
     gemm_tc::launch_tc_gemm(
         &client,
         &plan,
@@ -480,15 +490,13 @@ fn attention(
     v: CubeTensor,
     masked: Option<CubeTensor>,
 ) -> CubeTensor {
-    let tensor_cores = q.client.name() == "cuda"
+    let tensor_cores = crate::switch::tensor_cores_enabled()
+        && precompiled::tensor_core_client(&q.client)
         && crate::tc_plan::attention_tensor_cores(q.dtype, q.meta.shape()[3]);
     // The tensor-core kernel reads 16-byte head rows: copy a view whose layout breaks them.
     let fit = |t: CubeTensor| {
         let t = inner_unit(t);
-        let s = t.meta.strides();
-        let aligned =
-            s[..3].iter().all(|s| s.is_multiple_of(8)) && offset_elems(&t).is_multiple_of(8);
-        if tensor_cores && !aligned {
+        if tensor_cores && !rows_16b(&t) {
             into_contiguous(t)
         } else {
             t
@@ -511,12 +519,7 @@ fn attention(
         Some(a) if a.meta.shape()[0] > 1 => tq * tk,
         _ => 0,
     };
-    let sms = q
-        .client
-        .properties()
-        .hardware
-        .num_streaming_multiprocessors
-        .unwrap_or(132) as usize;
+    let sms = precompiled::sms(&q.client);
     let mask_ty = mask.as_ref().map(|a| {
         let ty = if a.dtype.size() == 1 {
             "unsigned char"
@@ -535,15 +538,7 @@ fn attention(
         )
     {
         let out = empty_like(&q, vec![b, tq, h, hd], q.dtype);
-        let partials = (plan.splits > 1).then(|| {
-            empty_device_contiguous_dtype(
-                q.client.clone(),
-                q.device.clone(),
-                vec![plan.partial_len()].into(),
-                DType::F32,
-            )
-            .handle
-        });
+        let partials = (plan.splits > 1).then(|| workspace(&q, plan.partial_len()).handle);
         attention_tc::launch_tc_attention(
             &q.client.clone(),
             &plan,

@@ -124,7 +124,10 @@ impl Bench {
             );
             self.rows
                 .push(("gemm".into(), shape.clone(), dtype, tuned, default));
-            self.rows.push(("gemm_tc".into(), shape, dtype, tc, tuned));
+            // f32 falls back to the autotuned matmul: no tensor-core row.
+            if dtype != DType::F32 {
+                self.rows.push(("gemm_tc".into(), shape, dtype, tc, tuned));
+            }
         }
     }
 
@@ -268,6 +271,7 @@ impl Bench {
                     format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] × {tk} keys"),
                     dtype,
                     || {
+                        let was = reflex_kernels::tensor_cores_enabled();
                         reflex_kernels::set_tensor_cores(false);
                         let y = reflex_kernels::dynamic_attention(
                             q.clone(),
@@ -275,7 +279,7 @@ impl Bench {
                             v.clone(),
                             Some(&mask),
                         );
-                        reflex_kernels::set_tensor_cores(true);
+                        reflex_kernels::set_tensor_cores(was);
                         y.unwrap()
                     },
                     || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),

@@ -676,6 +676,24 @@ impl Suite {
                         &want,
                         true,
                     );
+                    // A checkpoint's layout: the [N, K] matrix transposed as a strided view.
+                    let wt: Vec<f32> = (0..k * n).map(|i| wv[(i % k) * n + i / k]).collect();
+                    let transposed = Linear {
+                        weight: Param::from_tensor(
+                            f32_tensor(&wt, [n, k], &dev).cast(dt).swap_dims(0, 1),
+                        ),
+                        bias: lin.bias.clone(),
+                    };
+                    let gott = host(reflex_kernels::linear(&transposed, x.clone()));
+                    self.record(
+                        "linear",
+                        format!("[{m}, {k}]·[{n}, {k}]ᵀ"),
+                        dt,
+                        &gott,
+                        &r,
+                        &want,
+                        true,
+                    );
                 }
             }
         }

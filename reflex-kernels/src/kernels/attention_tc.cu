@@ -15,6 +15,14 @@
 // MASK_T (its element type), MASK_BS (its batch stride, 0 = one mask for all), PER (keys per
 // split), SPLITS, F16 (0 = bf16). Head rows must be 16-byte aligned (the host checks).
 
+#if !defined(HD) || !defined(HDP) || !defined(G) || !defined(TQ) || !defined(TK) || \
+    !defined(KVH) || !defined(BATCH) || !defined(QS0) || !defined(QS1) || !defined(QS2) || \
+    !defined(KS0) || !defined(KS1) || !defined(KS2) || !defined(VS0) || !defined(VS1) || \
+    !defined(VS2) || !defined(HAS_MASK) || !defined(MASK_T) || !defined(MASK_BS) || \
+    !defined(PER) || !defined(SPLITS) || !defined(F16)
+#error "attention_tc.cu: the host defines every parameter (tc_plan.rs)"
+#endif
+
 #define ROWS (TQ * G)
 #define BR 64
 #define KT 16

@@ -14,7 +14,8 @@ const BODY: &str = concat!(
 
 /// Attention per `plan` into `out` (contiguous `[B, Tq, H, hd]`). `q`, `k`, `v` are 16-bit
 /// buffers with the plan's strides; `mask` the plan's mask buffer, if it has one; `partials` an
-/// f32 buffer of [`TcAttentionPlan::partial_len`] elements when the plan splits the keys.
+/// f32 buffer of [`TcAttentionPlan::partial_len`] elements, given exactly when the plan splits
+/// the keys.
 pub fn launch_tc_attention(
     client: &Client,
     plan: &TcAttentionPlan,
@@ -30,9 +31,14 @@ pub fn launch_tc_attention(
         entry,
         threads,
     };
+    assert_eq!(
+        partials.is_some(),
+        plan.splits > 1,
+        "partials exactly when the plan splits the keys"
+    );
     let mask = mask.unwrap_or_else(|| q.clone());
     // Without a split the partials are never touched: any buffer stands in.
-    let part = partials.filter(|_| plan.splits > 1);
+    let part = partials;
     let part_or_out = part.clone().unwrap_or_else(|| out.clone());
     kernel("reflex_attn_tc", 128).launch(
         client,

@@ -11,6 +11,12 @@
 // and 16-byte aligned operands (the host checks); rows and columns past M, N, K are zero-filled
 // on load and never stored.
 
+#if !defined(BM) || !defined(BN) || !defined(BK) || !defined(WM) || !defined(WN) || \
+    !defined(STAGES) || !defined(M) || !defined(N) || !defined(K) || !defined(LDA) || \
+    !defined(LDB) || !defined(KSPLIT) || !defined(SPLITS) || !defined(HAS_BIAS) || !defined(F16)
+#error "gemm_tc.cu: the host defines every parameter (tc_plan.rs)"
+#endif
+
 #define THREADS ((BM / WM) * (BN / WN) * 32)
 #define MT (WM / 16)
 #define NT (WN / 8)

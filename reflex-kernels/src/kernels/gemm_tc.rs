@@ -10,7 +10,7 @@ const BODY: &str = concat!(include_str!("tc_common.cuh"), include_str!("gemm_tc.
 
 /// `out = x·w (+ bias)` per `plan`. `x`, `w`, `bias` and `out` are 16-bit buffers laid out as
 /// the plan says (rows of `lda`/`ldb` elements, 16-byte aligned); `out` is `[M, N]` contiguous.
-/// `workspace` (f32 `[splits, M, N]`) is needed when the plan splits K.
+/// `workspace` (f32 `[splits, M, N]`) is given exactly when the plan splits K.
 pub fn launch_tc_gemm(
     client: &Client,
     plan: &TcGemmPlan,
@@ -28,7 +28,12 @@ pub fn launch_tc_gemm(
         entry,
         threads,
     };
-    match workspace.filter(|_| plan.splits > 1) {
+    assert_eq!(
+        workspace.is_some(),
+        plan.splits > 1,
+        "a workspace exactly when the plan splits K"
+    );
+    match workspace {
         None => kernel("reflex_gemm_tc", plan.tile.threads() as u32).launch(
             client,
             plan.grid(),

@@ -8,6 +8,22 @@ use cubecl::ir::{ElemType, UIntKind};
 use cubecl::prelude::*;
 use cubecl::server::{Handle, KernelArguments};
 
+/// Whether `client`'s device can run the tensor-core texts: CUDA (cubecl's CPU runtime, in local
+/// checks, cannot load CUDA C++) on sm_80 or newer (cp.async and bf16 mma.sync; cubecl reports
+/// sm_80+ as `copy_async`).
+pub fn tensor_core_client(client: &Client) -> bool {
+    client.name() == "cuda" && client.features().copy_async
+}
+
+/// The device's multiprocessor count (132 on an H100 when the runtime does not say).
+pub fn sms(client: &Client) -> usize {
+    client
+        .properties()
+        .hardware
+        .num_streaming_multiprocessors
+        .unwrap_or(132) as usize
+}
+
 /// One entry point of a kernel text, compiled with `defines` prepended.
 pub struct Precompiled {
     /// The kernel text (a constant whose entry points no other text uses).

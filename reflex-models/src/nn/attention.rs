@@ -1,9 +1,9 @@
-//! The attention of the prefix encodes, SigLIP and the joint form: reflex-kernels' reference
-//! (scaled dot-product with grouped K/V heads, f32 softmax, masked scores set to
-//! [`MASK_VALUE`]), the single copy of these ops. Masks come in burn's convention (`true` = masked out), as
-//! `reflex_cache::mask_tensor` — the one place the convention flips — produces them. The
-//! denoising loop's dynamic queries call `reflex_kernels::dynamic_attention` instead: the same
-//! ops on CPU, the fused flash-decoding kernel on CUDA.
+//! The attention ops: reflex-kernels' reference (scaled dot-product with grouped K/V heads, f32
+//! softmax, masked scores set to [`MASK_VALUE`]), the single copy of these ops. Masks come in
+//! burn's convention (`true` = masked out), as `reflex_cache::mask_tensor` — the one place the
+//! convention flips — produces them. The prefix encodes, SigLIP's encoder and the denoising
+//! loop call `reflex_kernels::dynamic_attention`: these same ops on CPU, the fused kernels on
+//! CUDA (tensor cores in bf16).
 
 pub use reflex_kernels::reference::{MASK_VALUE, attention};
 
