@@ -25,12 +25,7 @@ pub fn launch_tc_attention(
     partials: Option<Handle>,
 ) {
     let defines = plan.defines();
-    let kernel = |entry, threads| Precompiled {
-        body: BODY,
-        defines: defines.clone(),
-        entry,
-        threads,
-    };
+    let kernel = |entry, threads| Precompiled::new(BODY, &defines, entry, threads);
     assert_eq!(
         partials.is_some(),
         plan.splits > 1,

@@ -22,12 +22,7 @@ pub fn launch_tc_gemm(
 ) {
     let defines = plan.defines();
     let bias = bias.unwrap_or_else(|| w.clone());
-    let kernel = |entry, threads| Precompiled {
-        body: BODY,
-        defines: defines.clone(),
-        entry,
-        threads,
-    };
+    let kernel = |entry, threads| Precompiled::new(BODY, &defines, entry, threads);
     assert_eq!(
         workspace.is_some(),
         plan.splits > 1,

@@ -37,6 +37,16 @@ pub struct Precompiled {
 }
 
 impl Precompiled {
+    /// Entry point `entry` of `body` compiled with `defines`, `threads` per CTA.
+    pub fn new(body: &'static str, defines: &str, entry: &'static str, threads: u32) -> Self {
+        Self {
+            body,
+            defines: defines.to_string(),
+            entry,
+            threads,
+        }
+    }
+
     /// Launches on `grid` with `buffers` as the kernel's pointer arguments, in order.
     pub fn launch(self, client: &Client, grid: [u32; 3], buffers: Vec<Handle>) {
         let args = buffers
