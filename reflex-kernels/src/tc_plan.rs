@@ -329,21 +329,22 @@ mod tests {
 
     const H100_SMS: usize = 132;
 
-    /// The names a kernel text's `#if !defined(…)` guard requires, in order.
-    fn required(kernel: &str) -> Vec<String> {
-        kernel
+    /// Asserts that `defines` writes exactly the names `kernel`'s `#if !defined(…)` guard
+    /// requires (in any order), and that the guard is there at all.
+    fn assert_defines_match(kernel: &str, defines: &str) {
+        let mut want: Vec<&str> = kernel
             .split("!defined(")
             .skip(1)
-            .map(|rest| rest.split(')').next().unwrap().to_string())
-            .collect()
-    }
-
-    /// The names `defines` writes, in order.
-    fn defined(defines: &str) -> Vec<String> {
-        defines
+            .map(|rest| rest.split(')').next().unwrap())
+            .collect();
+        let mut got: Vec<&str> = defines
             .lines()
-            .map(|l| l.split_whitespace().nth(1).unwrap().to_string())
-            .collect()
+            .map(|l| l.split_whitespace().nth(1).unwrap())
+            .collect();
+        assert!(!want.is_empty(), "the kernel's guard is gone");
+        want.sort();
+        got.sort();
+        assert_eq!(got, want);
     }
 
     /// Every split runs at least one K tile, and the splits cover K exactly once.
@@ -413,12 +414,7 @@ mod tests {
     fn defines_are_exactly_what_the_gemm_kernel_requires() {
         let p = TcGemmPlan::new([51, 1024, 4096], 4096, 1024, true, false, H100_SMS).unwrap();
         let text = p.defines();
-        let mut want = required(include_str!("kernels/gemm_tc.cu"));
-        let mut got = defined(&text);
-        assert!(!want.is_empty(), "the kernel's guard is gone");
-        want.sort();
-        got.sort();
-        assert_eq!(got, want);
+        assert_defines_match(include_str!("kernels/gemm_tc.cu"), &text);
         assert!(text.contains("#define SPLITS 8\n") && text.contains("#define HAS_BIAS 1\n"));
     }
 
@@ -481,12 +477,7 @@ mod tests {
     #[test]
     fn defines_are_exactly_what_the_attention_kernel_requires() {
         let text = pi0_attention(611).defines();
-        let mut want = required(include_str!("kernels/attention_tc.cu"));
-        let mut got = defined(&text);
-        assert!(!want.is_empty(), "the kernel's guard is gone");
-        want.sort();
-        got.sort();
-        assert_eq!(got, want);
+        assert_defines_match(include_str!("kernels/attention_tc.cu"), &text);
         assert!(text.contains("#define MASK_T unsigned char\n"));
     }
 }
