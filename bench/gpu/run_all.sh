@@ -2,12 +2,14 @@
 # Issue 10 on the GPU machine: Reflex (reflex bench --random ...), the reflex-kernels checks and the
 # LeRobot 0.6.1 peer, on one card, then one table. Run from the repository root with OUT set:
 #
-#   bash bench/gpu/run_all.sh [STAGE ...]   STAGE: kernels reflex lerobot compile table (default: all)
+#   bash bench/gpu/run_all.sh [STAGE ...]   STAGE: kernels selftest reflex profile lerobot compile table (default: all)
 #
 #   kernels  kernel-selftest --quick, kernel-bench, kernels_torch.py, combine.py -> kernels.md
 #   selftest reflex selftest --device cuda: tiny PI0/PI0.5/SmolVLA, then full-size PI0, vs the CPU oracle
 #   reflex   reflex bench --random pi0 (N=10, sweep 1,10), pi05, smolvla (N=1), then pi0_n1, pi0_f32
 #   lerobot  lerobot_peer.py eager bf16: pi0, pi05, smolvla, pi0_n10 (20 images + 480 text tokens), one process each
+#   profile  ncu over one Reflex chunk (reflex bench --profile-chunk): each kernel's GPU time, Pi0
+#            N=1 and N=10 -> profile_<run>.csv, profile.py -> profile_<run>.md
 #   compile  lerobot_peer.py torch.compile (reduce-overhead) of pi0, only if LEROBOT_COMPILE_S fits
 #   table    bench/gpu/table.py over .gpu-out/ and $OUT -> $OUT/table.md
 #
@@ -30,6 +32,7 @@
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
 #   LEROBOT_COMPILE_S=240   the compile stage's limit; it runs only if this many seconds (+30) are
 #                           left of the budget; 0 turns it off
+#   PROFILE_RUNS="pi0_n1 pi0"  T_PROFILE=240   the profile stage (runs as in REFLEX_RUNS, short)
 #   T_SELFTEST_FULL=180   reflex selftest of full-size PI0 (the selftest stage)
 #   T_SELFTEST=120   reflex selftest of the tiny models (the selftest stage)
 #   T_KSELFTEST=240 T_KBENCH=300 T_KTORCH=90 KBENCH_ARGS=""   the kernels stage (0: skip a step;
@@ -64,6 +67,8 @@ LEROBOT_SPLIT=${LEROBOT_SPLIT:-10}
 T_LEROBOT=${T_LEROBOT:-180}
 LEROBOT_COMPILE_S=${LEROBOT_COMPILE_S:-240}
 T_SELFTEST=${T_SELFTEST:-120}
+PROFILE_RUNS=${PROFILE_RUNS:-"pi0_n1 pi0"}
+T_PROFILE=${T_PROFILE:-240}
 T_KSELFTEST=${T_KSELFTEST:-240}
 T_SELFTEST_FULL=${T_SELFTEST_FULL:-180}
 T_KBENCH=${T_KBENCH:-300}
@@ -75,7 +80,7 @@ mkdir -p "$OUT" || exit 1
 STATUS=$OUT/status.tsv
 [ -f "$STATUS" ] || printf 'step\tstatus\trc\twall_s\ttimeout_s\tgpu_mem_peak_mib\tgpu_mem_base_mib\n' > "$STATUS"
 
-stages=${*:-kernels selftest reflex lerobot compile table}
+stages=${*:-kernels selftest reflex profile lerobot compile table}
 log() { echo "[run_all $(( $(date +%s) - START ))s] $*" | tee -a "$OUT/run_all.log"; }
 left() { echo $(( BUDGET_S - ($(date +%s) - START) )); }
 # allot WANT: seconds a step may run (min of WANT and what is left of the budget), 0 to skip it.
@@ -249,6 +254,33 @@ stage_selftest() {
     stash
 }
 
+# ncu with the range closed until the bench's extra chunk: only that chunk's kernels are profiled,
+# one at a time (gpu__time_duration only: one pass, no replay). The measured chunk before it runs
+# with ncu attached but not profiling; profile.py takes the gaps from its timings (profile_<run>.json).
+stage_profile() {
+    local r t args ncu
+    ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu /usr/local/cuda*/bin/ncu 2>/dev/null | head -1)
+    for r in $PROFILE_RUNS; do
+        if [ -z "$ncu" ] || [ ! -x "$BIN/reflex" ]; then skip "profile_$r" "no ncu or no $BIN/reflex"; continue; fi
+        case $r in
+            pi0) args="--random pi0 --dtype bf16 --window 10 --windows 10 --warmup 12" ;;
+            pi0_n1) args="--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
+            pi05) args="--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
+            smolvla) args="--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
+            *) skip "profile_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue ;;
+        esac
+        t=$(allot "$T_PROFILE")
+        if [ "$t" = 0 ]; then skip "profile_$r" budget; continue; fi
+        # shellcheck disable=SC2086 # args are lists of flags
+        step "profile_$r" "$t" "$ncu" --clock-control none --profile-from-start off \
+            --metrics gpu__time_duration.sum --csv --print-units base --log-file "$OUT/profile_$r.csv" \
+            "$BIN/reflex" bench $args --device cuda --text-tokens 48 --chunks 1 --sweep-chunks 1 \
+            --chunk-sizes 50 --sim-seconds 1 --profile-chunk --json "$OUT/profile_$r.json"
+        python3 bench/gpu/profile.py "$OUT/profile_$r.csv" "$OUT/profile_$r.json" > "$OUT/profile_$r.md" 2> "$OUT/profile_$r.py.err"
+    done
+    stash
+}
+
 stage_lerobot() {
     local m t margs
     if ! ls .whl/*.whl > /dev/null 2>&1; then
@@ -317,8 +349,8 @@ gpu_info
 [ -x "$BIN/reflex" ] && ldd "$BIN/reflex" > "$OUT/ldd_reflex.txt" 2>&1
 for s in $stages; do
     case $s in
-        kernels|selftest|reflex|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
-        *) log "unknown stage '$s' (kernels selftest reflex lerobot compile table)" ;;
+        kernels|selftest|reflex|profile|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
+        *) log "unknown stage '$s' (kernels selftest reflex profile lerobot compile table)" ;;
     esac
 done
 stash

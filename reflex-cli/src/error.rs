@@ -128,6 +128,9 @@ pub enum CliError {
     /// A tensor could not be read back from the device.
     #[error("cannot read a tensor back from the device: {0}")]
     Readback(String),
+    /// The profiler range could not be opened (`bench --profile-chunk`).
+    #[error("profiler range: {0}")]
+    Profiler(reflex_kernels::KernelError),
     /// A check the command exists to make failed (parity, exactness).
     #[error("{0}")]
     CheckFailed(String),
@@ -167,6 +170,7 @@ impl CliError {
             | CliError::Sched(_)
             | CliError::Plot { .. }
             | CliError::Readback(_)
+            | CliError::Profiler(_)
             | CliError::CheckFailed(_) => Exit::Failure,
         }
     }

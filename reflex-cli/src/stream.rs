@@ -290,6 +290,25 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
         Ok(())
     }
 
+    /// Policy `i` alone observes `inputs` and acts inside a CUDA profiler range (device 0, the
+    /// one `--device cuda` runs on), the actions read back before it closes. Nothing is kept:
+    /// neither latencies nor the comparison with the oracle.
+    pub(crate) fn profiled_step(
+        &self,
+        i: usize,
+        inputs: &FrameInputs,
+        label: u64,
+        state: Option<&Tensor<1>>,
+        noise: &Noise,
+    ) -> Result<()> {
+        let p = &self.policies[i];
+        let _range = reflex_kernels::profiler_range(0).map_err(CliError::Profiler)?;
+        p.observe(Frame::new(inputs.clone(), label))?;
+        let chunk = p.act(state, noise.clone())?;
+        host(chunk.actions)?;
+        Ok(())
+    }
+
     /// Policy `i`'s actions of the last step (`None` before the first).
     pub(crate) fn last_actions(&self, i: usize) -> Option<Vec<f32>> {
         self.last.get(i).filter(|a| !a.is_empty()).cloned()

@@ -42,6 +42,13 @@ pub enum KernelError {
     /// A scalar argument is outside its domain (non-positive epsilon, out-of-range row index…).
     #[error("invalid argument: {0}")]
     Argument(&'static str),
+    /// A profiler range was asked for where there is no CUDA device to profile.
+    #[error("a profiler range needs a CUDA device (a build with the `cuda` feature)")]
+    NoProfiler,
+    /// The CUDA driver refused a call (the profiler range).
+    #[cfg(feature = "cuda")]
+    #[error("CUDA driver: {0:?}")]
+    Driver(cudarc::driver::DriverError),
 }
 
 /// `Ok` if `t` holds floats (plain or quantized).

@@ -82,6 +82,7 @@ mod merge;
 mod norm;
 pub mod oracle;
 mod packed;
+mod profiler;
 pub mod reference;
 mod residual;
 mod rope;
@@ -106,6 +107,7 @@ pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
 pub use merge::{GatherPlan, GatherRun, merge_gather};
 pub use norm::{adaptive_norm, fused_adaptive_norm, rms_norm};
 pub use packed::{GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, SeparateQkv};
+pub use profiler::{ProfilerRange, profiler_range};
 pub use residual::gated_residual;
 pub use rope::rope;
 pub use switch::{

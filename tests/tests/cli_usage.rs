@@ -30,6 +30,8 @@ fn usage_errors_exit_2_on_stderr() {
         vec!["convert"],
         vec!["inspect", "--no-such-flag"],
         vec!["bench", "--chunks", "many"],
+        // The profiler range is for CUDA only: refused before anything loads.
+        vec!["bench", "--profile-chunk", "--device", "cpu"],
     ] {
         let r = reflex(&args);
         assert_eq!(r.exit, Exit::Usage, "{args:?}: {}", r.all());

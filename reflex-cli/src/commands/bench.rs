@@ -64,6 +64,11 @@ pub struct BenchArgs {
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
     pub no_capture: bool,
+    /// After the measured chunks, run one more Reflex chunk (a new frame's `observe`, then
+    /// `act` and the read-back) inside a CUDA profiler range, for a profiler started with
+    /// `--profile-from-start off` (e.g. `ncu`); the report does not include it. Needs `cuda`.
+    #[arg(long)]
+    pub profile_chunk: bool,
     /// Where to run.
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     pub device: DeviceArg,
@@ -251,6 +256,12 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     if let Some(p) = &args.plot {
         check_svg_path(p)?;
     }
+    if args.profile_chunk && args.device != DeviceArg::Cuda {
+        return Err(CliError::bad(
+            "--profile-chunk",
+            "profiles a CUDA device: needs --device cuda",
+        ));
+    }
     let device = args.device.device()?;
     // Before loading: fused weights are packed at load.
     reflex_kernels::set_fused(!args.unfused);
@@ -337,6 +348,20 @@ fn go<M: StreamingModel + 'static>(
             max_abs_vs_oracle: lock.max_abs_diff(i),
         })
         .collect();
+    if args.profile_chunk {
+        // After the rows: this chunk is not in the report.
+        let k = total;
+        let inputs = camera.frame(0.02 * k as f64, &tokens, &device);
+        let state = s.state(model.as_ref(), k);
+        lock.profiled_step(
+            reflex,
+            &inputs,
+            k as u64,
+            state.as_ref(),
+            &Noise::Seeded(k as u64),
+        )?;
+        io.note("profiled one Reflex chunk (observe + act) inside a CUDA profiler range");
+    }
     let reflex_case = measured("Reflex act, measured", lock.act_ms(reflex));
     let standard_case = measured("Standard act, measured", lock.act_ms(0));
     drop(lock);
