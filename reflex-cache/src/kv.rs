@@ -202,6 +202,19 @@ pub struct KvCache {
     merged: Option<MergedContext>,
     /// Writes into a merged buffer that found it shared (see [`KvCache::merged_relocations`]).
     merged_relocations: u64,
+    /// The last merge's window RoPE rows on the device, by position list.
+    window_rope: Option<WindowRope>,
+    /// How often a merge uploaded window RoPE rows (see [`KvCache::window_rope_uploads`]).
+    window_rope_uploads: u64,
+}
+
+/// A full window with unchanged pad masks has the same positions at every merge, so its
+/// `[rows, head_dim / 2]` cos/sin rows (5 MB at Pi0's N = 10) are uploaded once, not per chunk.
+#[derive(Debug, Clone)]
+struct WindowRope {
+    positions: Vec<usize>,
+    cos: Tensor<2>,
+    sin: Tensor<2>,
 }
 
 impl KvCache {
@@ -265,6 +278,8 @@ impl KvCache {
             slot_valid: vec![vec![false; layout.frame_len()]; layout.max_frames()],
             merged: None,
             merged_relocations: 0,
+            window_rope: None,
+            window_rope_uploads: 0,
         })
     }
 
@@ -543,7 +558,7 @@ impl KvCache {
         let plan = if src.is_empty() {
             None
         } else {
-            let (cos, sin) = self.rope.cos_sin(&positions, &self.device);
+            let (cos, sin) = self.window_rope(positions);
             Some(gather.plan(src, l, cos, sin).map_err(CacheError::Gather)?)
         };
         for buf in &mut self.layers {
@@ -570,6 +585,31 @@ impl KvCache {
         }
         self.merged = Some(ctx.clone());
         Ok(ctx)
+    }
+
+    /// The window's cos/sin rows at `positions`: the last merge's when the positions repeat.
+    fn window_rope(&mut self, positions: Vec<usize>) -> (Tensor<2>, Tensor<2>) {
+        if let Some(w) = self
+            .window_rope
+            .as_ref()
+            .filter(|w| w.positions == positions)
+        {
+            return (w.cos.clone(), w.sin.clone());
+        }
+        let (cos, sin) = self.rope.cos_sin(&positions, &self.device);
+        self.window_rope_uploads += 1;
+        self.window_rope = Some(WindowRope {
+            positions,
+            cos: cos.clone(),
+            sin: sin.clone(),
+        });
+        (cos, sin)
+    }
+
+    /// How many merges uploaded new window RoPE rows; the others reused the previous merge's
+    /// (the positions were the same).
+    pub fn window_rope_uploads(&self) -> u64 {
+        self.window_rope_uploads
     }
 
     fn merged_or_err(&self, what: &'static str) -> Result<&MergedContext, CacheError> {
@@ -1102,6 +1142,49 @@ mod tests {
             }
             Ok((mk, mv))
         }
+    }
+
+    /// Merges whose window positions repeat reuse the RoPE rows; the merged buffers stay bitwise
+    /// those of a cache that merges the same stream for the first time.
+    #[test]
+    fn a_repeating_window_reuses_its_rope_rows() {
+        let device = Device::flex();
+        let (l, f, n, s, layers) = (2, 3, 2, 2, 1);
+        let lay = layout(l, f, n, s, layers);
+        let fresh_cache = || {
+            let mut c = KvCache::new(lay, 10000.0, DType::F32, &device).unwrap();
+            let (k, v) = (
+                per_layer(layers, l, 1.0, &device),
+                per_layer(layers, l, 2.0, &device),
+            );
+            c.set_prefix(&k, &v, &[true, true]).unwrap();
+            c
+        };
+        // Masks: the same for chunks 0-3, one pad from chunk 4 on.
+        let valid = |chunk: usize| [true, chunk < 4, true];
+        let frame = |chunk: usize| per_layer(layers, f, 10.0 * chunk as f32, &device);
+        let mut c = fresh_cache();
+        let mut uploads = Vec::new();
+        for chunk in 0..7 {
+            c.push_frame(&frame(chunk), &frame(chunk), &valid(chunk))
+                .unwrap();
+            c.merge().unwrap();
+            uploads.push(c.window_rope_uploads());
+            let mut fresh = fresh_cache();
+            for i in chunk.saturating_sub(n - 1)..=chunk {
+                fresh.push_frame(&frame(i), &frame(i), &valid(i)).unwrap();
+            }
+            fresh.merge().unwrap();
+            let (kc, _) = c.merged_context_kv(0).unwrap();
+            let (kf, _) = fresh.merged_context_kv(0).unwrap();
+            let bits = |t: Tensor<3>| host(t).iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(kc), bits(kf), "chunk {chunk}");
+            c.split();
+        }
+        // Growing (1, then 2 frames): new positions; full with the same masks (chunks 2, 3):
+        // reused; chunk 4's window mixes the masks and chunk 5's has the pad in both frames: new
+        // positions each; chunk 6's window has chunk 5's masks: reused.
+        assert_eq!(uploads, vec![1, 2, 2, 2, 3, 4, 4]);
     }
 
     #[test]

@@ -36,6 +36,19 @@ static_assert(BR * HDP * 2 + 2 * KT * HDP * 2 <= 48 * 1024, "static shared memor
 
 __device__ __forceinline__ u32 swz(u32 r, u32 c) { return c ^ (r & 7); }
 
+// One K or V tile (keys k0..k0 + KT of KV head kh) into `dst`, swizzled; keys past `kend` and
+// columns past HD are zero-filled.
+__device__ __forceinline__ void load_kv(u16* dst, const u16* __restrict__ src, size_t s0,
+                                        size_t s1, size_t s2, u32 b, u32 kh, u32 k0, u32 kend,
+                                        u32 tid) {
+    for (u32 idx = tid; idx < KT * HCH; idx += 128) {
+        const u32 r = idx / HCH, c = idx % HCH, key = k0 + r;
+        const bool ok = key < kend && c < HD / 8;
+        const size_t base = ok ? b * s0 + key * s1 + kh * s2 + c * 8 : 0;
+        cp_async16(smem_addr(&dst[r * HDP + swz(r, c) * 8]), src + base, ok);
+    }
+}
+
 // grid (split, row block, batch·KVH), 128 threads. `part` holds SPLITS × [batch·KVH, ROWS, HD]
 // f32 accumulators, then SPLITS × [batch·KVH, ROWS, 2] (max, sum); `out` is [B, TQ, H, HD].
 extern "C" __global__ void __launch_bounds__(128)
@@ -73,21 +86,30 @@ extern "C" __global__ void __launch_bounds__(128)
     // This thread's two rows (g and g + 8 of the warp's 16).
     const u32 row0 = rb + warp * 16 + g;
 
+    // K and V of a tile travel as separate cp.async groups into one buffer each, so V(t) lands
+    // while S(t) is computed and K(t + 1) while the softmax and P·V(t) are: the groups go
+    // Q, K0, V0, K1, V1, ..., and "all but the newest group" is always the one a stage needs.
+    load_kv(sK, k, KS0, KS1, KS2, b, kh, kbeg, kend, tid);
+    asm volatile("cp.async.commit_group;\n" ::);
+    load_kv(sV, v, VS0, VS1, VS2, b, kh, kbeg, kend, tid);
+    asm volatile("cp.async.commit_group;\n" ::);
+
     for (u32 k0 = kbeg; k0 < kend; k0 += KT) {
-        __syncthreads();
-        for (u32 idx = tid; idx < 2 * KT * HCH; idx += 128) {
-            const u32 which = idx / (KT * HCH), rest = idx % (KT * HCH);
-            const u32 r = rest / HCH, c = rest % HCH, key = k0 + r;
-            const bool ok = key < kend && c < HD / 8;
-            const size_t base = ok ? (size_t)b * (which ? VS0 : KS0) +
-                                         (size_t)key * (which ? VS1 : KS1) +
-                                         (size_t)kh * (which ? VS2 : KS2) + c * 8
-                                   : 0;
-            u16* dst = which ? sV : sK;
-            cp_async16(smem_addr(&dst[r * HDP + swz(r, c) * 8]), (which ? v : k) + base, ok);
-        }
-        asm volatile("cp.async.commit_group;\n" ::);
-        asm volatile("cp.async.wait_group 0;\n" ::);
+        const u32 kn = k0 + KT;
+#if HAS_MASK
+        // This tile's mask bytes, read before the wait so their latency hides behind it.
+        bool masked[2][4];
+#pragma unroll
+        for (int j = 0; j < 2; ++j)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) {
+                const u32 key = k0 + j * 8 + 2 * t4 + (e & 1);
+                const u32 row = row0 + (e >= 2 ? 8 : 0);
+                masked[j][e] = row < ROWS && key < kend &&
+                               mask[(size_t)b * MASK_BS + (size_t)(row / G) * TK + key] != 0;
+            }
+#endif
+        asm volatile("cp.async.wait_group 1;\n" ::);  // Q and K(t) are in; V(t) may not be
         __syncthreads();
 
         // S = Q·Kᵀ for the warp's 16 rows × 16 keys (two n8 tiles).
@@ -107,6 +129,9 @@ extern "C" __global__ void __launch_bounds__(128)
             mma16816(s[0], a, kb[0], kb[1]);
             mma16816(s[1], a, kb[2], kb[3]);
         }
+        __syncthreads();  // every warp is done with sK
+        if (kn < kend) load_kv(sK, k, KS0, KS1, KS2, b, kh, kn, kend, tid);
+        asm volatile("cp.async.commit_group;\n" ::);  // empty on the last tile: the count holds
 
         // Scale, mask, online softmax (rows g: elements 0,1; g + 8: elements 2,3).
         float mx[2] = {START_MAX, START_MAX};
@@ -118,10 +143,7 @@ extern "C" __global__ void __launch_bounds__(128)
                 const u32 row = row0 + (e >= 2 ? 8 : 0);
                 float val = s[j][e] * scale;
 #if HAS_MASK
-                if (row < ROWS && key < kend) {
-                    const u32 tq = row / G;
-                    if (mask[(size_t)b * MASK_BS + (size_t)tq * TK + key]) val = MASKED;
-                }
+                if (masked[j][e]) val = MASKED;
 #endif
                 if (key >= kend) val = -__int_as_float(0x7f800000);
                 s[j][e] = val;
@@ -153,6 +175,9 @@ extern "C" __global__ void __launch_bounds__(128)
             o[j][3] *= corr[1];
         }
 
+        asm volatile("cp.async.wait_group 1;\n" ::);  // V(t) is in; K(t + 1) may not be
+        __syncthreads();
+
         // O += P·V: P's accumulator layout is the A fragment of an m16k16 tile.
         u32 pa[4] = {pack2(s[0][0], s[0][1]), pack2(s[0][2], s[0][3]), pack2(s[1][0], s[1][1]),
                      pack2(s[1][2], s[1][3])};
@@ -164,6 +189,9 @@ extern "C" __global__ void __launch_bounds__(128)
             mma16816(o[2 * nj], pa, vb[0], vb[1]);
             mma16816(o[2 * nj + 1], pa, vb[2], vb[3]);
         }
+        __syncthreads();  // every warp is done with sV
+        if (kn < kend) load_kv(sV, v, VS0, VS1, VS2, b, kh, kn, kend, tid);
+        asm volatile("cp.async.commit_group;\n" ::);
     }
 
 #pragma unroll
