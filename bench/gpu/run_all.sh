@@ -35,7 +35,7 @@
 #   PROFILE_RUNS="pi0_n1 pi0"  T_PROFILE=240   the profile stage (runs as in REFLEX_RUNS, short)
 #   T_SELFTEST_FULL=180   reflex selftest of full-size PI0 (the selftest stage)
 #   T_SELFTEST=120   reflex selftest of the tiny models (the selftest stage)
-#   T_KSELFTEST=240 T_KBENCH=300 T_KTORCH=90 KBENCH_ARGS=""   the kernels stage (0: skip a step;
+#   T_KSELFTEST=240 T_KBENCH=300 T_KTORCH=90 KBENCH_ARGS="" KSELFTEST_ARGS="--quick"   the kernels stage (0: skip a step;
 #                     first-use compilation through NVRTC is most of it: --quick took over 110 s)
 #   BIN=/tmp/reflex-bin  STASH=.gpu-out (empty: no copy)  GPU_INDEX=0  MEM_POLL_MS=200
 set -u
@@ -74,6 +74,7 @@ T_SELFTEST_FULL=${T_SELFTEST_FULL:-180}
 T_KBENCH=${T_KBENCH:-300}
 T_KTORCH=${T_KTORCH:-90}
 KBENCH_ARGS=${KBENCH_ARGS:-}
+KSELFTEST_ARGS=${KSELFTEST_ARGS:---quick}
 export PYTHONUNBUFFERED=1 RUST_BACKTRACE=1 TORCHINDUCTOR_CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-/tmp/inductor}
 mkdir -p "$OUT" || exit 1
 [ -n "$STASH" ] && mkdir -p "$STASH"
@@ -180,7 +181,8 @@ stage_kernels() {
     if [ ! -x "$BIN/kernel-selftest" ]; then skip kernel_selftest "no $BIN/kernel-selftest"; else
         t=$(allot "$T_KSELFTEST")
         if [ "$t" = 0 ]; then skip kernel_selftest budget; else
-            step kernel_selftest "$t" "$BIN/kernel-selftest" --quick --json "$OUT/kernel_selftest.json"
+            # shellcheck disable=SC2086 # a list of flags
+            step kernel_selftest "$t" "$BIN/kernel-selftest" $KSELFTEST_ARGS --json "$OUT/kernel_selftest.json"
         fi
     fi
     if [ ! -x "$BIN/kernel-bench" ]; then skip kernel_bench "no $BIN/kernel-bench"; else
