@@ -37,6 +37,10 @@
 #   T_SELFTEST=120   reflex selftest of the tiny models (the selftest stage)
 #   T_KSELFTEST=240 T_KBENCH=300 T_KTORCH=90 KBENCH_ARGS="" KSELFTEST_ARGS="--quick"   the kernels stage (0: skip a step;
 #                     first-use compilation through NVRTC is most of it: --quick took over 110 s)
+#   COMPILE_CACHE=1   write ./cubecl.toml ([compilation] cache = true, if there is none): cubecl's
+#                     on-disk PTX cache (the `persistence` feature, target/environment/), keyed
+#                     by each binary's build id, so a later process of the same binary loads
+#                     what an earlier one compiled through NVRTC instead of compiling it again
 #   BIN=/tmp/reflex-bin  STASH=.gpu-out (empty: no copy)  GPU_INDEX=0  MEM_POLL_MS=200
 set -u
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -75,6 +79,10 @@ T_KBENCH=${T_KBENCH:-300}
 T_KTORCH=${T_KTORCH:-90}
 KBENCH_ARGS=${KBENCH_ARGS:-}
 KSELFTEST_ARGS=${KSELFTEST_ARGS:---quick}
+COMPILE_CACHE=${COMPILE_CACHE:-1}
+if [ "$COMPILE_CACHE" = 1 ] && [ ! -f cubecl.toml ]; then
+    printf '[compilation]\ncache = true\n' > cubecl.toml
+fi
 export PYTHONUNBUFFERED=1 RUST_BACKTRACE=1 TORCHINDUCTOR_CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-/tmp/inductor}
 mkdir -p "$OUT" || exit 1
 [ -n "$STASH" ] && mkdir -p "$STASH"
