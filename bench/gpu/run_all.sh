@@ -9,7 +9,7 @@
 #   reflex   reflex bench --random pi0 (N=10, sweep 1,10), pi05, smolvla (N=1), then pi0_n1, pi0_f32
 #   lerobot  lerobot_peer.py eager bf16: pi0, pi05, smolvla, pi0_n10 (20 images + 480 text tokens), one process each
 #   profile  ncu over one Reflex chunk (reflex bench --profile-chunk): each kernel's GPU time, Pi0
-#            N=1 and N=10 -> profile_<run>.csv, profile.py -> profile_<run>.md
+#            N=1 and N=10 -> profile_<run>.csv, kernel_profile.py -> profile_<run>.md
 #   compile  lerobot_peer.py torch.compile (reduce-overhead) of pi0, only if LEROBOT_COMPILE_S fits
 #   table    bench/gpu/table.py over .gpu-out/ and $OUT -> $OUT/table.md
 #
@@ -37,10 +37,11 @@
 #   T_SELFTEST=120   reflex selftest of the tiny models (the selftest stage)
 #   T_KSELFTEST=240 T_KBENCH=300 T_KTORCH=90 KBENCH_ARGS="" KSELFTEST_ARGS="--quick"   the kernels stage (0: skip a step;
 #                     first-use compilation through NVRTC is most of it: --quick took over 110 s)
-#   COMPILE_CACHE=1   write ./cubecl.toml ([compilation] cache = true, if there is none): cubecl's
-#                     on-disk PTX cache (the `persistence` feature, target/environment/), keyed
-#                     by each binary's build id, so a later process of the same binary loads
-#                     what an earlier one compiled through NVRTC instead of compiling it again
+#   COMPILE_CACHE=0   1: write ./cubecl.toml ([compilation] cache = true, if there is none), cubecl's
+#                     on-disk PTX cache (target/environment/, keyed by each binary's build id).
+#                     Off: with it on (H200, 2026-12-13) kernel-selftest failed at its first
+#                     read-back ("An error happened during execution") and reflex bench
+#                     segfaulted; the same binaries without it passed. Cause not established.
 #   BIN=/tmp/reflex-bin  STASH=.gpu-out (empty: no copy)  GPU_INDEX=0  MEM_POLL_MS=200
 set -u
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -79,7 +80,7 @@ T_KBENCH=${T_KBENCH:-300}
 T_KTORCH=${T_KTORCH:-90}
 KBENCH_ARGS=${KBENCH_ARGS:-}
 KSELFTEST_ARGS=${KSELFTEST_ARGS:---quick}
-COMPILE_CACHE=${COMPILE_CACHE:-1}
+COMPILE_CACHE=${COMPILE_CACHE:-0}
 if [ "$COMPILE_CACHE" = 1 ] && [ ! -f cubecl.toml ]; then
     printf '[compilation]\ncache = true\n' > cubecl.toml
 fi
@@ -266,7 +267,7 @@ stage_selftest() {
 
 # ncu with the range closed until the bench's extra chunk: only that chunk's kernels are profiled,
 # one at a time (gpu__time_duration only: one pass, no replay). The measured chunk before it runs
-# with ncu attached but not profiling; profile.py takes the gaps from its timings (profile_<run>.json).
+# with ncu attached but not profiling; kernel_profile.py takes the gaps from its timings (profile_<run>.json).
 stage_profile() {
     local r t args ncu
     ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu /usr/local/cuda*/bin/ncu 2>/dev/null | head -1)
@@ -286,7 +287,7 @@ stage_profile() {
             --metrics gpu__time_duration.sum --csv --print-units base --log-file "$OUT/profile_$r.csv" \
             "$BIN/reflex" bench $args --device cuda --text-tokens 48 --chunks 1 --sweep-chunks 1 \
             --chunk-sizes 50 --sim-seconds 1 --profile-chunk --json "$OUT/profile_$r.json"
-        python3 bench/gpu/profile.py "$OUT/profile_$r.csv" "$OUT/profile_$r.json" > "$OUT/profile_$r.md" 2> "$OUT/profile_$r.py.err"
+        python3 bench/gpu/kernel_profile.py "$OUT/profile_$r.csv" "$OUT/profile_$r.json" > "$OUT/profile_$r.md" 2> "$OUT/profile_$r.py.err"
     done
     stash
 }

@@ -7,7 +7,7 @@ kernels of exactly one chunk: the new frame's `observe`, then `act` (which start
 merge's gather kernel). ncu runs kernels one at a time, so these are each kernel's own time,
 without launch gaps or overlap; the gap is the bench's measured stage time minus their sum.
 
-    python3 bench/gpu/profile.py PROFILE.csv [BENCH.json] > profile.md
+    python3 bench/gpu/kernel_profile.py PROFILE.csv [BENCH.json] > profile.md
 
 BENCH.json (optional): the same run's `reflex bench --json` (its measured chunk ran before the
 range, with ncu attached but not profiling); its Reflex row's observe / act times give the gaps.
