@@ -140,7 +140,6 @@ extern "C" __global__ void __launch_bounds__(128)
 #pragma unroll
             for (int e = 0; e < 4; ++e) {
                 const u32 key = k0 + j * 8 + 2 * t4 + (e & 1);
-                const u32 row = row0 + (e >= 2 ? 8 : 0);
                 float val = s[j][e] * scale;
 #if HAS_MASK
                 if (masked[j][e]) val = MASKED;
