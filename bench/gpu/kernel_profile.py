@@ -61,7 +61,8 @@ def read(path):
 
 
 def split(rows):
-    """(observe, act): act starts at the first merge-gather kernel."""
+    """(observe, act): act starts at the first merge-gather kernel (layer 0's prefix copy, just
+    before it, lands in observe)."""
     for i, r in enumerate(rows):
         if category(r[1]) == "merge gather":
             return rows[:i], rows[i:]
@@ -73,7 +74,7 @@ def table(rows, title, wall_ms=None):
     out = [f"### {title}: {len(rows)} kernels, {total / 1e6:.2f} ms of kernel time"]
     if wall_ms is not None:
         gap = wall_ms - total / 1e6
-        out[0] += f"; measured {wall_ms:.2f} ms without the profiler, so {gap:.2f} ms of launch gaps and host waits"
+        out[0] += f"; measured {wall_ms:.2f} ms with ncu attached but not profiling, so {gap:.2f} ms of launch gaps, host waits and ncu's own overhead"
     out += ["", "| category | kernels | total ms | mean µs | share |", "|---|---|---|---|---|"]
     by = defaultdict(lambda: [0, 0.0])
     for r in rows:
@@ -120,7 +121,7 @@ def main():
     print(table(observe, "observe (the new frame's encode)", obs_ms))
     print(table(act, "act (merge, per-chunk work, the loop)", act_ms))
     if loop_ms is not None:
-        print(f"The bench's measured loop (`denoise`, no profiler): {loop_ms:.2f} ms; act's kernel time above includes the merge and the per-chunk work too.\n")
+        print(f"The bench's measured loop (`denoise`, ncu attached, not profiling): {loop_ms:.2f} ms; act's kernel time above includes the merge and the per-chunk work too.\n")
 
 
 if __name__ == "__main__":

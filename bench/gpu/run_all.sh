@@ -2,14 +2,17 @@
 # Issue 10 on the GPU machine: Reflex (reflex bench --random ...), the reflex-kernels checks and the
 # LeRobot 0.6.1 peer, on one card, then one table. Run from the repository root with OUT set:
 #
-#   bash bench/gpu/run_all.sh [STAGE ...]   STAGE: kernels selftest reflex profile lerobot compile table (default: all)
+#   bash bench/gpu/run_all.sh [STAGE ...]   STAGE: kernels selftest reflex profile lerobot compile table
+#                                           (default: all but profile, which has not produced rows yet)
 #
 #   kernels  kernel-selftest --quick, kernel-bench, kernels_torch.py, combine.py -> kernels.md
 #   selftest reflex selftest --device cuda: tiny PI0/PI0.5/SmolVLA, then full-size PI0, vs the CPU oracle
 #   reflex   reflex bench --random pi0 (N=10, sweep 1,10), pi05, smolvla (N=1), then pi0_n1, pi0_f32
 #   lerobot  lerobot_peer.py eager bf16: pi0, pi05, smolvla, pi0_n10 (20 images + 480 text tokens), one process each
 #   profile  ncu over one Reflex chunk (reflex bench --profile-chunk): each kernel's GPU time, Pi0
-#            N=1 and N=10 -> profile_<run>.csv, kernel_profile.py -> profile_<run>.md
+#            N=1 and N=10 -> profile_<run>.csv, kernel_profile.py -> profile_<run>.md. Not in the
+#            default stages: on an H200 (2026-12-13) ncu failed at the range's first kernel
+#            (bench/gpu/RESULTS.md §0)
 #   compile  lerobot_peer.py torch.compile (reduce-overhead) of pi0, only if LEROBOT_COMPILE_S fits
 #   table    bench/gpu/table.py over .gpu-out/ and $OUT -> $OUT/table.md
 #
@@ -82,7 +85,9 @@ KBENCH_ARGS=${KBENCH_ARGS:-}
 KSELFTEST_ARGS=${KSELFTEST_ARGS:---quick}
 COMPILE_CACHE=${COMPILE_CACHE:-0}
 if [ "$COMPILE_CACHE" = 1 ] && [ ! -f cubecl.toml ]; then
-    printf '[compilation]\ncache = true\n' > cubecl.toml
+    printf '# written by run_all.sh (COMPILE_CACHE=1)\n[compilation]\ncache = true\n' > cubecl.toml
+elif [ "$COMPILE_CACHE" = 0 ] && grep -qs 'written by run_all.sh' cubecl.toml; then
+    rm -f cubecl.toml  # an earlier COMPILE_CACHE=1 call's, left on a warm machine
 fi
 export PYTHONUNBUFFERED=1 RUST_BACKTRACE=1 TORCHINDUCTOR_CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-/tmp/inductor}
 mkdir -p "$OUT" || exit 1
@@ -90,7 +95,7 @@ mkdir -p "$OUT" || exit 1
 STATUS=$OUT/status.tsv
 [ -f "$STATUS" ] || printf 'step\tstatus\trc\twall_s\ttimeout_s\tgpu_mem_peak_mib\tgpu_mem_base_mib\n' > "$STATUS"
 
-stages=${*:-kernels selftest reflex profile lerobot compile table}
+stages=${*:-kernels selftest reflex lerobot compile table}
 log() { echo "[run_all $(( $(date +%s) - START ))s] $*" | tee -a "$OUT/run_all.log"; }
 left() { echo $(( BUDGET_S - ($(date +%s) - START) )); }
 # allot WANT: seconds a step may run (min of WANT and what is left of the budget), 0 to skip it.
@@ -274,7 +279,7 @@ stage_profile() {
     for r in $PROFILE_RUNS; do
         if [ -z "$ncu" ] || [ ! -x "$BIN/reflex" ]; then skip "profile_$r" "no ncu or no $BIN/reflex"; continue; fi
         case $r in
-            pi0) args="--random pi0 --dtype bf16 --window 10 --windows 10 --warmup 12" ;;
+            pi0) args="--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12" ;;
             pi0_n1) args="--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
             pi05) args="--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
             smolvla) args="--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;

@@ -5,6 +5,7 @@
 use crate::KernelError;
 
 /// Profile collection on CUDA device `ordinal`'s primary context while alive.
+#[must_use = "the range closes when this is dropped"]
 pub struct ProfilerRange {
     // Dropped in order: the profiler stops while the context is still held.
     #[cfg(feature = "cuda")]

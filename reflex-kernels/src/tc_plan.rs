@@ -187,7 +187,10 @@ pub const ATTN_ROWS: usize = 64;
 pub const ATTN_KEYS: usize = 16;
 /// Fewest keys one attention split takes.
 const ATTN_MIN_KEYS_PER_SPLIT: usize = 64;
-/// Attention CTAs that fit one multiprocessor at once (168 registers × 128 threads).
+/// Attention CTAs per multiprocessor the split count aims at. Set for 168 registers × 128
+/// threads; the pipelined kernel uses 219, so 2 fit and Pi0 N=10's 357 CTAs take 1.35 waves.
+/// Forcing 3 with `__launch_bounds__(128, 3)` spills (200 bytes); 2 here is the untested fix
+/// (bench/gpu/RESULTS.md §0).
 const ATTN_CTAS_PER_SM: usize = 3;
 
 /// One attention problem as `attention_tc.cu` runs it: `q` `[B, Tq, H, hd]`, `k`/`v`
