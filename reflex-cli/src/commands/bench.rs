@@ -321,10 +321,16 @@ fn go<M: StreamingModel + 'static>(
     let mut progress = Progress::new(io, "inference", total as u64, Unit::Count);
     let camera = s.camera();
     let device = model.device().clone();
+    // Chunk k's frame (at 50 Hz camera time), state and noise.
+    let chunk_inputs = |k: usize| {
+        (
+            camera.frame(0.02 * k as f64, &tokens, &device),
+            s.state(model.as_ref(), k),
+            Noise::Seeded(k as u64),
+        )
+    };
     for k in 0..total {
-        let inputs = camera.frame(0.02 * k as f64, &tokens, &device);
-        let state = s.state(model.as_ref(), k);
-        let noise = Noise::Seeded(k as u64);
+        let (inputs, state, noise) = chunk_inputs(k);
         lock.step(&inputs, k as u64, state.as_ref(), &noise, k >= args.warmup)?;
         let last = lock.act_ms(reflex).last().copied().unwrap_or(0.0);
         progress.set(io, k as u64 + 1, &format!("Reflex act {last:.2} ms"));
@@ -350,16 +356,8 @@ fn go<M: StreamingModel + 'static>(
         .collect();
     if args.profile_chunk {
         // After the rows: this chunk is not in the report.
-        let k = total;
-        let inputs = camera.frame(0.02 * k as f64, &tokens, &device);
-        let state = s.state(model.as_ref(), k);
-        lock.profiled_step(
-            reflex,
-            &inputs,
-            k as u64,
-            state.as_ref(),
-            &Noise::Seeded(k as u64),
-        )?;
+        let (inputs, state, noise) = chunk_inputs(total);
+        lock.profiled_step(reflex, &inputs, total as u64, state.as_ref(), &noise)?;
         io.note("profiled one Reflex chunk (observe + act) inside a CUDA profiler range");
     }
     let reflex_case = measured("Reflex act, measured", lock.act_ms(reflex));
