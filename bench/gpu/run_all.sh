@@ -2,7 +2,7 @@
 # Issue 10 on the GPU machine: Reflex (reflex bench --random ...), the reflex-kernels checks and the
 # LeRobot 0.6.1 peer, on one card, then one table. Run from the repository root with OUT set:
 #
-#   bash bench/gpu/run_all.sh [STAGE ...]   STAGE: kernels selftest reflex profile lerobot compile table
+#   bash bench/gpu/run_all.sh [STAGE ...]   STAGE: kernels selftest reflex profile trace lerobot compile table
 #                                           (default: all but profile, which has not produced rows yet)
 #
 #   kernels  kernel-selftest --quick, kernel-bench, kernels_torch.py, combine.py -> kernels.md
@@ -13,6 +13,9 @@
 #            N=1 and N=10 -> profile_<run>.csv, kernel_profile.py -> profile_<run>.md. Not in the
 #            default stages: on an H200 (2026-12-13) ncu failed at the range's first kernel
 #            (bench/gpu/RESULTS.md §0)
+#   trace    the same runs with ktrace.so (CUPTI, bench/gpu/ktrace.c) injected: the extra chunk's
+#            kernels on their real timeline, so GEMM / attention / norms / idle gaps ->
+#            trace_<run>.md (trace_profile.py) and trace_<run>.csv.gz. Not in the default stages
 #   compile  lerobot_peer.py torch.compile (reduce-overhead) of pi0, only if LEROBOT_COMPILE_S fits
 #   table    bench/gpu/table.py over .gpu-out/ and $OUT -> $OUT/table.md
 #
@@ -28,7 +31,8 @@
 #                     minus RESERVE_S=20) and is skipped when that is under MIN_STEP_S=30
 #   REFLEX_RUNS="pi0 pi05 smolvla pi0_n1 pi0_f32"   in this order; the table needs the first three;
 #                     also pi0_unfused (reflex-kernels off), pi0_n1_notc / pi0_notc (no tensor-core
-#                     GEMM and attention) and pi0_nocapture (loop not a CUDA graph)
+#                     GEMM and attention), pi0_nocapture (loop not a CUDA graph) and pi0_ctas3
+#                     (N=10 with the attention planner set for 3 resident CTAs per SM)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
@@ -237,7 +241,10 @@ stage_reflex() {
             pi0_notc) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --no-tensor-cores" ;;
             # The same as pi0_n1 with the loop run op by op instead of replayed as a CUDA graph.
             pi0_nocapture) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture)"; continue ;;
+            # The N=10 chunk with the attention planner set for 3 resident CTAs per SM (the plan
+            # before it knew the kernel fits 2): the planner's A/B against pi0.
+            pi0_ctas3) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-ctas-per-sm 3" ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_ctas3)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi
@@ -293,6 +300,50 @@ stage_profile() {
             "$BIN/reflex" bench $args --device cuda --text-tokens 48 --chunks 1 --sweep-chunks 1 \
             --chunk-sizes 50 --sim-seconds 1 --profile-chunk --json "$OUT/profile_$r.json"
         python3 bench/gpu/kernel_profile.py "$OUT/profile_$r.csv" "$OUT/profile_$r.json" > "$OUT/profile_$r.md" 2> "$OUT/profile_$r.py.err"
+    done
+    stash
+}
+
+# ktrace.so (bench/gpu/ktrace.c, CUPTI) injected into the same short runs as the profile stage: the
+# extra chunk's kernels, copies and idle time on its real timeline (graph replays included);
+# trace_profile.py -> trace_<run>.md. Built here from the CUDA toolkit's and CUPTI's headers;
+# .gpu/ktrace.so (pack.sh's build) is the fallback.
+build_ktrace() {
+    local inc cupti
+    KTRACE_LIB=$(find /usr/local /opt /usr/lib/python3* /usr/local/lib/python3* -name 'libcupti.so*' 2>/dev/null | sort | head -1)
+    inc=$(ls -d /usr/local/cuda/include /usr/local/cuda-*/include 2>/dev/null | head -1)
+    cupti=$(find /usr/local /opt /usr/lib/python3* /usr/local/lib/python3* -name cupti.h -path '*include*' 2>/dev/null | head -1)
+    KTRACE_SO=""
+    if [ -n "$inc" ] && [ -n "$cupti" ] && [ -n "$KTRACE_LIB" ] && command -v gcc >/dev/null &&
+        gcc -std=c11 -D_GNU_SOURCE -shared -fPIC -O2 -I"$inc" -I"$(dirname "$cupti")" bench/gpu/ktrace.c \
+            -o /tmp/ktrace.so "$KTRACE_LIB" -lpthread 2> "$OUT/ktrace_build.err"; then
+        KTRACE_SO=/tmp/ktrace.so
+    elif [ -f .gpu/ktrace.so ]; then
+        KTRACE_SO=$ROOT/.gpu/ktrace.so
+    fi
+    log "ktrace: ${KTRACE_SO:-none}; CUPTI ${KTRACE_LIB:-not found}; headers ${inc:-?} ${cupti:-?}"
+}
+stage_trace() {
+    local r t args
+    build_ktrace
+    for r in $PROFILE_RUNS; do
+        if [ -z "$KTRACE_SO" ] || [ ! -x "$BIN/reflex" ]; then skip "trace_$r" "no ktrace.so or no $BIN/reflex"; continue; fi
+        case $r in
+            pi0) args="--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12" ;;
+            pi0_n1) args="--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
+            pi05) args="--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
+            smolvla) args="--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
+            *) skip "trace_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue ;;
+        esac
+        t=$(allot "$T_PROFILE")
+        if [ "$t" = 0 ]; then skip "trace_$r" budget; continue; fi
+        # shellcheck disable=SC2086 # args are lists of flags
+        CUDA_INJECTION64_PATH=$KTRACE_SO KTRACE_OUT=/tmp/trace_$r.csv \
+            LD_LIBRARY_PATH=$(dirname "${KTRACE_LIB:-/}")${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH} step "trace_$r" "$t" \
+            "$BIN/reflex" bench $args --device cuda --text-tokens 48 --chunks 3 --sweep-chunks 1 \
+            --chunk-sizes 50 --sim-seconds 1 --profile-chunk --json "$OUT/trace_$r.json"
+        python3 bench/gpu/trace_profile.py "/tmp/trace_$r.csv" > "$OUT/trace_$r.md" 2> "$OUT/trace_$r.py.err"
+        gzip -c "/tmp/trace_$r.csv" > "$OUT/trace_$r.csv.gz"
     done
     stash
 }
@@ -365,8 +416,8 @@ gpu_info
 [ -x "$BIN/reflex" ] && ldd "$BIN/reflex" > "$OUT/ldd_reflex.txt" 2>&1
 for s in $stages; do
     case $s in
-        kernels|selftest|reflex|profile|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
-        *) log "unknown stage '$s' (kernels selftest reflex profile lerobot compile table)" ;;
+        kernels|selftest|reflex|profile|trace|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
+        *) log "unknown stage '$s' (kernels selftest reflex profile trace lerobot compile table)" ;;
     esac
 done
 stash

@@ -111,6 +111,6 @@ pub use profiler::{ProfilerRange, profiler_range};
 pub use residual::gated_residual;
 pub use rope::rope;
 pub use switch::{
-    fused_enabled, is_kernel_device, poison_outputs, set_fused, set_tensor_cores,
-    tensor_cores_enabled,
+    attention_ctas_per_sm, fused_enabled, is_kernel_device, poison_outputs,
+    set_attention_ctas_per_sm, set_fused, set_tensor_cores, tensor_cores_enabled,
 };

@@ -1,6 +1,6 @@
 //! Where a call runs: the fused kernel or the reference.
 
-use core::sync::atomic::{AtomicBool, Ordering};
+use core::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use burn::prelude::*;
 #[cfg(feature = "cuda")]
@@ -9,6 +9,7 @@ use burn::tensor::DType;
 static FUSED: AtomicBool = AtomicBool::new(true);
 static POISON: AtomicBool = AtomicBool::new(false);
 static TENSOR_CORES: AtomicBool = AtomicBool::new(true);
+static ATTN_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_CTAS_PER_SM);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
 /// runs its [`reference`](crate::reference) on every device: an A/B switch for model-level
@@ -34,6 +35,19 @@ pub fn set_tensor_cores(enabled: bool) {
 /// Whether the tensor-core kernels may run (see [`set_tensor_cores`]).
 pub fn tensor_cores_enabled() -> bool {
     TENSOR_CORES.load(Ordering::Relaxed)
+}
+
+/// Sets how many tensor-core attention CTAs the split planner counts as resident per
+/// multiprocessor (default [`ATTN_CTAS_PER_SM`](crate::tc_plan::ATTN_CTAS_PER_SM), what the
+/// kernel's registers allow); 0 is taken as 1. An A/B knob for the planner (`reflex bench
+/// --attn-ctas-per-sm`): the results do not depend on it beyond f32 summation order.
+pub fn set_attention_ctas_per_sm(ctas: usize) {
+    ATTN_CTAS_PER_SM.store(ctas.max(1), Ordering::Relaxed);
+}
+
+/// The attention planner's resident CTAs per multiprocessor (see [`set_attention_ctas_per_sm`]).
+pub fn attention_ctas_per_sm() -> usize {
+    ATTN_CTAS_PER_SM.load(Ordering::Relaxed)
 }
 
 /// Self-test aid: while on, every output a kernel allocates is filled with NaN before the

@@ -187,11 +187,11 @@ pub const ATTN_ROWS: usize = 64;
 pub const ATTN_KEYS: usize = 16;
 /// Fewest keys one attention split takes.
 const ATTN_MIN_KEYS_PER_SPLIT: usize = 64;
-/// Attention CTAs per multiprocessor the split count aims at. Set for 168 registers × 128
-/// threads; the pipelined kernel uses 219, so 2 fit and Pi0 N=10's 357 CTAs take 1.35 waves.
-/// Forcing 3 with `__launch_bounds__(128, 3)` spills (200 bytes); 2 here is the untested fix
-/// (bench/gpu/RESULTS.md §0).
-const ATTN_CTAS_PER_SM: usize = 3;
+/// Attention CTAs resident per multiprocessor: the pipelined kernel's 219 registers × 128 threads
+/// leave room for 2 (3 would need `__launch_bounds__(128, 3)`, which spills 200 bytes). The
+/// split count fills one wave of these slots and never spills into a second one. The default of
+/// [`crate::attention_ctas_per_sm`], which the CUDA launch passes on as `slots`.
+pub const ATTN_CTAS_PER_SM: usize = 2;
 
 /// One attention problem as `attention_tc.cu` runs it: `q` `[B, Tq, H, hd]`, `k`/`v`
 /// `[B, Tk, KV, hd]` with element strides over (batch, token, head), an optional mask
@@ -226,14 +226,16 @@ pub struct TcAttentionPlan {
 impl TcAttentionPlan {
     /// The plan, or `None` when the kernel cannot take the problem: a head dim that is not a
     /// multiple of 8 up to 256 (the kernel pads it to a multiple of 64), heads that KV heads do
-    /// not divide, no keys or queries, or a stride that breaks 16-byte head rows.
+    /// not divide, no keys or queries, or a stride that breaks 16-byte head rows. `slots`: the
+    /// CTAs the device holds at once (multiprocessors × [`crate::attention_ctas_per_sm`]); the
+    /// key splits fill at most one wave of them.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         [batch, tq, tk, heads, kv_heads, head_dim]: [usize; 6],
         strides: [[usize; 3]; 3],
         mask: Option<(&'static str, usize)>,
         f16: bool,
-        sms: usize,
+        slots: usize,
     ) -> Option<Self> {
         let fits = attention_head_dim(head_dim)
             && kv_heads > 0
@@ -245,7 +247,8 @@ impl TcAttentionPlan {
         }
         let group = heads / kv_heads;
         let base = (tq * group).div_ceil(ATTN_ROWS) * batch * kv_heads;
-        let want = (sms * ATTN_CTAS_PER_SM).div_ceil(base);
+        // Whole waves only: a split past the resident slots would start a second, mostly idle wave.
+        let want = slots / base;
         let splits = want.clamp(1, (tk / ATTN_MIN_KEYS_PER_SPLIT).max(1));
         let per_split = tk.div_ceil(splits).next_multiple_of(ATTN_KEYS);
         Some(Self {
@@ -429,7 +432,7 @@ mod tests {
             [q, kv, kv],
             Some(("unsigned char", 0)),
             false,
-            H100_SMS,
+            H100_SMS * ATTN_CTAS_PER_SM,
         )
         .unwrap()
     }
@@ -446,11 +449,13 @@ mod tests {
                 "{p:?}"
             );
         }
-        // 408 rows in 7 blocks; 5651 keys split until about three CTAs per multiprocessor.
+        // 408 rows in 7 blocks; 5651 keys split until one wave of the resident slots is full,
+        // and no further (a 1.35-wave plan is what a planner set for 3 per SM gave).
         let p = pi0_attention(5651);
         assert_eq!(p.grid()[1..], [7, 1]);
         let ctas = p.grid().iter().product::<u32>() as usize;
-        assert!((H100_SMS * 2..=H100_SMS * 4).contains(&ctas), "{ctas}");
+        let slots = H100_SMS * ATTN_CTAS_PER_SM;
+        assert!(ctas <= slots && ctas * 10 >= slots * 9, "{ctas} CTAs for {slots} slots");
         assert_eq!(p.partial_len(), p.splits * 408 * 258);
         assert_eq!(pi0_attention(40).partial_len(), 0);
     }
@@ -458,7 +463,7 @@ mod tests {
     #[test]
     fn attention_rejects_what_the_kernel_cannot_take() {
         let s = [[64, 64, 64]; 3];
-        let plan = |d: [usize; 6], s| TcAttentionPlan::new(d, s, None, false, 132);
+        let plan = |d: [usize; 6], s| TcAttentionPlan::new(d, s, None, false, 264);
         assert!(plan([1, 4, 9, 4, 2, 64], s).is_some());
         assert!(
             plan([1, 4, 9, 4, 2, 72], s).is_some(),

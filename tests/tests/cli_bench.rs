@@ -32,6 +32,8 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         json.as_os_str(),
         "--plot".as_ref(),
         svg.as_os_str(),
+        "--attn-ctas-per-sm".as_ref(),
+        "3".as_ref(),
     ]);
     assert_eq!(r.exit, Exit::Ok, "{}", r.all());
     for needle in [
@@ -57,6 +59,9 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert!(by("NaiveCache")["mse_vs_oracle"].as_f64().unwrap() > 0.0);
     assert_eq!(by("Reflex")["act_ms"]["count"], 4);
     assert_eq!(j["window_sweep"].as_array().unwrap().len(), 2);
+    // The planner knob is reported as set (the CPU never runs the kernel it plans).
+    assert_eq!(j["attn_ctas_per_sm"], 3);
+    assert_eq!(j["tensor_cores"], false);
     // Two latency cases × three modes; two chunk sizes × three modes.
     assert_eq!(j["responsiveness"].as_array().unwrap().len(), 6);
     assert_eq!(j["chunk_sweep"].as_array().unwrap().len(), 6);

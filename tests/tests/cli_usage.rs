@@ -32,6 +32,9 @@ fn usage_errors_exit_2_on_stderr() {
         vec!["bench", "--chunks", "many"],
         // The profiler range is for CUDA only: refused before anything loads.
         vec!["bench", "--profile-chunk", "--device", "cpu"],
+        // The attention planner's knob takes 1..=16 resident CTAs.
+        vec!["bench", "--attn-ctas-per-sm", "0"],
+        vec!["bench", "--attn-ctas-per-sm", "17"],
     ] {
         let r = reflex(&args);
         assert_eq!(r.exit, Exit::Usage, "{args:?}: {}", r.all());

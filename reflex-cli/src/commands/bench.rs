@@ -60,6 +60,11 @@ pub struct BenchArgs {
     /// runs them).
     #[arg(long)]
     pub no_tensor_cores: bool,
+    /// Resident tensor-core attention CTAs per multiprocessor that the attention's key-split
+    /// planner fills one wave of (default: what the kernel's registers allow, 2). An A/B knob
+    /// for the planner; the CPU never runs the kernel.
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=16))]
+    pub attn_ctas_per_sm: Option<u16>,
     /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
@@ -225,6 +230,8 @@ pub struct BenchReport {
     /// Whether reflex-kernels' tensor-core kernels could run: on `cuda` with fused kernels and
     /// without `--no-tensor-cores` (they also need bf16/f16).
     pub tensor_cores: bool,
+    /// The attention planner's resident CTAs per multiprocessor (`--attn-ctas-per-sm`).
+    pub attn_ctas_per_sm: usize,
 }
 
 /// Runs the command.
@@ -266,6 +273,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     // Before loading: fused weights are packed at load.
     reflex_kernels::set_fused(!args.unfused);
     reflex_kernels::set_tensor_cores(!args.no_tensor_cores);
+    if let Some(n) = args.attn_ctas_per_sm {
+        reflex_kernels::set_attention_ctas_per_sm(n.into());
+    }
     let (setup, model) = match &args.random {
         Some(name) => Setup::random(name, args.weights_seed, &device, args.dtype)?,
         None => {
@@ -452,6 +462,7 @@ fn go<M: StreamingModel + 'static>(
         hz: args.hz,
         sim_seconds: args.sim_seconds,
         tensor_cores: args.device == DeviceArg::Cuda && !args.unfused && !args.no_tensor_cores,
+        attn_ctas_per_sm: reflex_kernels::attention_ctas_per_sm(),
     })
 }
 

@@ -534,7 +534,7 @@ fn attention(
             [qs, ks, vs],
             mask_ty,
             q.dtype == DType::F16,
-            sms,
+            sms * crate::attention_ctas_per_sm(),
         )
     {
         let out = empty_like(&q, vec![b, tq, h, hd], q.dtype);
