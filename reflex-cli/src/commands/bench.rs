@@ -65,10 +65,14 @@ pub struct BenchArgs {
     /// for the planner; the CPU never runs the kernel.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=16))]
     pub attn_ctas_per_sm: Option<u16>,
-    /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
-    /// graph is the default on `cuda`; the CPU never records).
+    /// Run every chunk's loop and every frame encode op by op instead of replaying them as
+    /// recorded CUDA graphs (the graphs are the default on `cuda`; the CPU never records).
     #[arg(long)]
     pub no_capture: bool,
+    /// Run every frame encode (`observe`) op by op while the loop still replays as a graph:
+    /// the encode graph's A/B.
+    #[arg(long)]
+    pub no_capture_observe: bool,
     /// After the measured chunks, run one more Reflex chunk (a new frame's `observe`, then
     /// `act` and the read-back) inside a CUDA profiler range, for a profiler started with
     /// `--profile-from-start off` (e.g. `ncu`); the report does not include it. Needs `cuda`.
@@ -138,6 +142,10 @@ pub struct InferenceRow {
     pub loop_replays: u64,
     /// Whether the recorded loop is a device graph (`None`: nothing recorded).
     pub loop_graph: Option<bool>,
+    /// Frames whose encode ran as a replay of a recorded graph (warm-up included).
+    pub encode_replays: u64,
+    /// Whether the recorded frame encode is a device graph (`None`: nothing recorded).
+    pub encode_graph: Option<bool>,
     /// The policy's persistent buffers (ring, pinned prefix, merged buffer, raw frames).
     pub cache_bytes: usize,
     /// Mean squared error of every action value against Standard's.
@@ -321,7 +329,9 @@ fn go<M: StreamingModel + 'static>(
     let tokens = synthetic_prompt(args.text_tokens, s.vocab);
     let frame_len = model.frame_len(s.cameras, tokens.len());
     let capture = args.device == DeviceArg::Cuda && !args.no_capture;
-    let config = StreamConfig::new(args.window, 0, frame_len).with_capture_loop(capture);
+    let config = StreamConfig::new(args.window, 0, frame_len)
+        .with_capture_loop(capture)
+        .with_capture_observe(capture && !args.no_capture_observe);
     let chunk_size = model.geometry().chunk;
 
     // 1. Inference, the three strategies in lockstep on one stream (Standard is the oracle).
@@ -359,6 +369,8 @@ fn go<M: StreamingModel + 'static>(
             encodes_per_chunk: lock.encodes_per_chunk(i),
             loop_replays: p.stats().loop_replays,
             loop_graph: p.loop_graph(),
+            encode_replays: p.stats().encode_replays,
+            encode_graph: p.encode_graph(),
             cache_bytes: p.memory_report().total_bytes,
             mse_vs_oracle: lock.mse(i),
             max_abs_vs_oracle: lock.max_abs_diff(i),
@@ -399,7 +411,9 @@ fn go<M: StreamingModel + 'static>(
     let mut window_sweep = Vec::new();
     let mut progress = Progress::new(io, "N sweep", args.windows.len() as u64, Unit::Count);
     for (wi, &n) in args.windows.iter().enumerate() {
-        let cfg = StreamConfig::new(n, 0, frame_len).with_capture_loop(capture);
+        let cfg = StreamConfig::new(n, 0, frame_len)
+            .with_capture_loop(capture)
+            .with_capture_observe(capture && !args.no_capture_observe);
         let mut lat = [Vec::new(), Vec::new()];
         let mut in_use: [Option<u64>; 2] = [None, None];
         let mut cache_bytes = 0;
@@ -489,13 +503,19 @@ fn peak_rss() -> Option<u64> {
     Some(kb * 1024)
 }
 
-/// How the row's loops ran: op by op, or replays of a recorded graph (how many).
+/// How the row's loops and frame encodes ran: op by op, or replays of a recorded graph (how
+/// many).
 fn loop_label(row: &InferenceRow) -> String {
-    match row.loop_graph {
-        None => "op by op".into(),
-        Some(true) => format!("CUDA graph, {} replays", row.loop_replays),
-        Some(false) => format!("recorded, {} re-runs", row.loop_replays),
-    }
+    let ran = |graph: Option<bool>, n: u64| match graph {
+        None => "op by op".to_string(),
+        Some(true) => format!("CUDA graph, {n} replays"),
+        Some(false) => format!("recorded, {n} re-runs"),
+    };
+    let encode = match (row.strategy.encodes_on_observe(), row.encode_graph) {
+        (false, _) => String::new(),
+        (true, g) => format!("; encode {}", ran(g, row.encode_replays)),
+    };
+    format!("{}{encode}", ran(row.loop_graph, row.loop_replays))
 }
 
 fn p50(p: &Option<Percentiles>) -> f64 {

@@ -72,6 +72,10 @@ pub struct SelftestRow {
     pub capture_replays: u64,
     /// Whether the captured loop was a device graph (`None`: nothing was recorded).
     pub capture_graph: Option<bool>,
+    /// Frames whose encode the captured policy replayed from its recorded graph.
+    pub encode_replays: u64,
+    /// Whether that encode graph is a device graph (`None`: nothing recorded).
+    pub encode_graph: Option<bool>,
     /// The tolerance both relative errors are held to.
     pub tolerance: f64,
     /// Both within tolerance (and finite).
@@ -137,14 +141,16 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
             // On a GPU the loop must really be a graph, replayed for the later chunks.
             // burn-ndarray never reports a buffer unique, so every merge counts as a moved
             // buffer there and the loop is never recorded (StreamConfig::capture_loop).
-            let want_replays = if args.device == DeviceArg::Ndarray {
-                0
+            let (want_replays, want_encodes) = if args.device == DeviceArg::Ndarray {
+                (0, 0)
             } else {
-                CAPTURE_REPLAYS
+                (CAPTURE_REPLAYS, ENCODE_REPLAYS)
             };
             let capture_ok = capture_rel <= tolerance
                 && capture.replays == want_replays
-                && (args.device != DeviceArg::Cuda || capture.graph == Some(true));
+                && capture.encode_replays == want_encodes
+                && (args.device != DeviceArg::Cuda
+                    || (capture.graph == Some(true) && capture.encode_graph == Some(true)));
             rows.push(SelftestRow {
                 arch: arch.clone(),
                 dtype: dtype_name(dtype.burn()).to_string(),
@@ -154,6 +160,8 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
                 capture_rel,
                 capture_replays: capture.replays,
                 capture_graph: capture.graph,
+                encode_replays: capture.encode_replays,
+                encode_graph: capture.encode_graph,
                 tolerance,
                 // NaN compares false: a NaN anywhere fails.
                 pass: chunk_rel <= tolerance && stream_rel <= tolerance && capture_ok,
@@ -186,6 +194,8 @@ struct CaptureDiff {
     max_abs: f64,
     replays: u64,
     graph: Option<bool>,
+    encode_replays: u64,
+    encode_graph: Option<bool>,
 }
 
 /// Chunks of the streamed check (window 2: two warm-up layouts, then full).
@@ -193,9 +203,13 @@ const STREAM_CHUNKS: usize = 7;
 /// Replays the captured policy must make: chunk 0 (one frame) and chunk 1 (the full window's
 /// first) run plain, chunk 2 records and replays, and so does every later one.
 const CAPTURE_REPLAYS: u64 = (STREAM_CHUNKS - 2) as u64;
+/// Frame encodes the captured policy must replay: frame 0 encodes plain, frame 1 (the same
+/// layout) records and replays, and so does every later one.
+const ENCODE_REPLAYS: u64 = (STREAM_CHUNKS - 1) as u64;
 
 /// On the device, over a wrapping window: max |Reflex − Standard| (plain loops), and Reflex
-/// with its loop captured ([`StreamConfig::capture_loop`]) against the same plain Reflex.
+/// with its loop and frame encodes captured ([`StreamConfig::capture_loop`],
+/// [`StreamConfig::capture_observe`]) against the same plain Reflex.
 fn stream_diffs<M: StreamingModel + 'static>(
     model: Arc<M>,
     s: &Setup,
@@ -205,7 +219,10 @@ fn stream_diffs<M: StreamingModel + 'static>(
     let frame_len = model.frame_len(s.cameras, tokens.len());
     let config = StreamConfig::new(2, 0, frame_len);
     let mut lock = Lockstep::new(&model, config, &[Strategy::Standard, Strategy::Reflex])?;
-    let captured = StreamingPolicy::new(Arc::clone(&model), config.with_capture_loop(true))?;
+    let captured = StreamingPolicy::new(
+        Arc::clone(&model),
+        config.with_capture_loop(true).with_capture_observe(true),
+    )?;
     let device = model.device().clone();
     let mut max_abs = 0f64;
     for k in 0..STREAM_CHUNKS {
@@ -232,6 +249,8 @@ fn stream_diffs<M: StreamingModel + 'static>(
         max_abs,
         replays: captured.stats().loop_replays,
         graph: captured.loop_graph(),
+        encode_replays: captured.stats().encode_replays,
+        encode_graph: captured.encode_graph(),
     };
     Ok((lock.max_abs_diff(1), capture))
 }
@@ -244,7 +263,7 @@ fn table(device: DeviceArg, kernels: &str, rows: &[SelftestRow]) -> String {
     );
     for r in rows {
         t += &format!(
-            "| {} | {} | {:.3e} | {:.3e} | {:.3e} | {:.3e} ({}, {} replays) | {:.1e} | {} | {:.1} |\n",
+            "| {} | {} | {:.3e} | {:.3e} | {:.3e} | {:.3e} ({}, {} replays; encode {}, {} replays) | {:.1e} | {} | {:.1} |\n",
             r.arch,
             r.dtype,
             r.chunk_max_abs,
@@ -257,6 +276,12 @@ fn table(device: DeviceArg, kernels: &str, rows: &[SelftestRow]) -> String {
                 None => "none",
             },
             r.capture_replays,
+            match r.encode_graph {
+                Some(true) => "graph",
+                Some(false) => "re-run",
+                None => "none",
+            },
+            r.encode_replays,
             r.tolerance,
             if r.pass { "pass" } else { "FAIL" },
             r.device_s

@@ -153,6 +153,58 @@ pub(crate) fn check_segment(
     Ok(())
 }
 
+/// What a segment encode reads besides its embeddings and context that depends only on the
+/// validity and positions: the attention mask over `[context; segment]` and RoPE's cos/sin at the
+/// segment's positions, on the device. Made once, outside a recording, so a recorded frame
+/// encode reads these buffers instead of uploading them.
+#[derive(Debug, Clone)]
+pub struct SegmentPlan {
+    mask: Tensor<4, Bool>,
+    cos: Tensor<2>,
+    sin: Tensor<2>,
+    context_valid: Vec<bool>,
+    valid: Vec<bool>,
+    positions: Vec<usize>,
+}
+
+impl SegmentPlan {
+    /// The plan of a segment with `valid` tokens at `positions` over a context of
+    /// `context_valid` tokens (positions already checked against `rope_table`).
+    pub(crate) fn new(
+        context_valid: &[bool],
+        valid: &[bool],
+        positions: &[usize],
+        rope_table: &RopeTable,
+        device: &Device,
+    ) -> Self {
+        let (cos, sin) = rope_table.cos_sin(positions, device);
+        Self {
+            mask: mask_tensor(&segment_mask(context_valid, valid), device),
+            cos,
+            sin,
+            context_valid: context_valid.to_vec(),
+            valid: valid.to_vec(),
+            positions: positions.to_vec(),
+        }
+    }
+
+    /// Validity of the segment's tokens.
+    pub fn valid(&self) -> &[bool] {
+        &self.valid
+    }
+
+    /// The segment's RoPE positions.
+    pub fn positions(&self) -> &[usize] {
+        &self.positions
+    }
+
+    /// Whether `context` is the one this plan's mask was made for (same validity).
+    pub(crate) fn fits(&self, context: Option<&Context>) -> bool {
+        let cv: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
+        cv == self.context_valid.as_slice()
+    }
+}
+
 /// Runs a checked segment through the VLM decoder `layers` over an optional `context` (rows
 /// before it, keys rotated), keeping each layer's K (before rotation) and V: the encode shared
 /// by PI0 / PI0.5 and SmolVLA. The last layer's output is not needed, so its attention and MLP
@@ -160,6 +212,7 @@ pub(crate) fn check_segment(
 ///
 /// # Shapes
 /// - `embs`: `[T, width]`; `valid`, `positions`: `[T]`
+/// - `context`: per layer `[Tc, kvh, hd]`
 pub(crate) fn encode_layers(
     layers: &[DecoderLayer],
     embs: Tensor<2>,
@@ -169,10 +222,21 @@ pub(crate) fn encode_layers(
     rope_table: &RopeTable,
     dtype: DType,
 ) -> Result<SegmentKv> {
-    let device = embs.device();
     let ctx_valid: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
-    let mask = mask_tensor(&segment_mask(ctx_valid, valid), &device);
-    let (cos, sin) = rope_table.cos_sin(positions, &device);
+    let plan = SegmentPlan::new(ctx_valid, valid, positions, rope_table, &embs.device());
+    encode_layers_planned(layers, embs, &plan, context, dtype)
+}
+
+/// [`encode_layers`] with the mask and RoPE rows of `plan` (made for `context`'s validity):
+/// no uploads and no device reads, so it can run inside a recording.
+pub(crate) fn encode_layers_planned(
+    layers: &[DecoderLayer],
+    embs: Tensor<2>,
+    plan: &SegmentPlan,
+    context: Option<&Context>,
+    dtype: DType,
+) -> Result<SegmentKv> {
+    let (mask, cos, sin) = (&plan.mask, &plan.cos, &plan.sin);
     let mut x = embs.cast(dtype);
     let mut out = Vec::with_capacity(layers.len());
     for (l, layer) in layers.iter().enumerate() {
@@ -184,8 +248,8 @@ pub(crate) fn encode_layers(
         if l + 1 == layers.len() {
             break;
         }
-        let q = rope(p.q, &cos, &sin)?;
-        let k = rope(p.k, &cos, &sin)?;
+        let q = rope(p.q, cos, sin)?;
+        let k = rope(p.k, cos, sin)?;
         let (k, v) = match context {
             Some(c) => (
                 Tensor::cat(vec![c.layers[l].k.clone(), k], 0),
@@ -197,14 +261,14 @@ pub(crate) fn encode_layers(
             q.unsqueeze_dim(0),
             k.unsqueeze_dim(0),
             v.unsqueeze_dim(0),
-            Some(&mask),
+            Some(mask),
         )?
         .squeeze_dim::<3>(0);
         x = layer.post_attention(x, a, p.gate, None)?;
     }
     Ok(SegmentKv {
         layers: out,
-        positions: positions.to_vec(),
-        valid: valid.to_vec(),
+        positions: plan.positions.clone(),
+        valid: plan.valid.clone(),
     })
 }

@@ -4,7 +4,9 @@ use burn::prelude::*;
 use burn::tensor::{DType, Int, TensorData};
 use reflex_kernels::{dynamic_attention, linear, rope};
 
-use super::context::{Context, LayerKv, SegmentKv, check_segment, encode_layers};
+use super::context::{
+    Context, LayerKv, SegmentKv, SegmentPlan, check_segment, encode_layers, encode_layers_planned,
+};
 use super::head::Suffix;
 use super::masks::{suffix_mask, suffix_rule};
 use super::model::PiModel;
@@ -59,6 +61,15 @@ impl PiModel {
     /// # Errors
     /// Wrong image shape; NaN/Inf pixels.
     pub fn embed_images(&self, images: &Tensor<4>) -> Result<Tensor<3>> {
+        self.check_images(images)?;
+        check_finite("images", images)?;
+        let pg = &self.paligemma_with_expert.paligemma;
+        let feats = pg.vision_tower.forward(images.clone().cast(self.dtype))?;
+        Ok(linear(&pg.multi_modal_projector, feats))
+    }
+
+    /// `images` is `[Ncam ≥ 1, 3, S, S]`.
+    fn check_images(&self, images: &Tensor<4>) -> Result<()> {
         let s = self.config.arch.siglip.image_size;
         let d = images.dims();
         if d[0] == 0 || d[1] != 3 || d[2] != s || d[3] != s {
@@ -68,10 +79,7 @@ impl PiModel {
                 d,
             ));
         }
-        check_finite("images", images)?;
-        let pg = &self.paligemma_with_expert.paligemma;
-        let feats = pg.vision_tower.forward(images.clone().cast(self.dtype))?;
-        Ok(linear(&pg.multi_modal_projector, feats))
+        Ok(())
     }
 
     /// Language-token embeddings, `embed_tokens[id] · √width` (the factor is f32 `√width`, as
@@ -83,6 +91,19 @@ impl PiModel {
         if tokens.len() != masks.len() {
             return Err(shape_err("token masks", tokens.len(), masks.len()));
         }
+        let ids = self.token_ids(tokens)?;
+        Ok(Embedded {
+            embs: self.embed_ids(ids.as_ref())?,
+            valid: masks.to_vec(),
+        })
+    }
+
+    /// `tokens` checked against the vocabulary and uploaded as the `[L]` ids that
+    /// [`PiModel::embed_frame_ids`] looks up (`None` for no tokens).
+    ///
+    /// # Errors
+    /// An id outside the vocabulary.
+    pub fn token_ids(&self, tokens: &[u32]) -> Result<Option<Tensor<1, Int>>> {
         let vocab = self.config.arch.vlm_gemma.vocab_size.unwrap_or(0);
         if let Some((index, &id)) = tokens
             .iter()
@@ -91,28 +112,31 @@ impl PiModel {
         {
             return Err(ModelError::TokenOutOfRange { id, index, vocab });
         }
+        Ok((!tokens.is_empty()).then(|| {
+            Tensor::<1, Int>::from_data(
+                TensorData::new(
+                    tokens.iter().map(|&t| t as i64).collect::<Vec<_>>(),
+                    [tokens.len()],
+                ),
+                &self.device,
+            )
+        }))
+    }
+
+    /// The scaled embedding rows of uploaded ids (`[0, width]` for none).
+    fn embed_ids(&self, ids: Option<&Tensor<1, Int>>) -> Result<Tensor<2>> {
         let width = self.config.arch.vlm_gemma.width;
         let lm = &self.paligemma_with_expert.paligemma.language_model;
         let table = lm
             .embed_tokens
             .as_ref()
             .ok_or_else(|| ModelError::Config("the VLM has no token embedding".into()))?;
-        let embs = if tokens.is_empty() {
-            Tensor::zeros([0, width], (&self.device, self.dtype))
-        } else {
-            let ids = Tensor::<1, Int>::from_data(
-                TensorData::new(
-                    tokens.iter().map(|&t| t as i64).collect::<Vec<_>>(),
-                    [tokens.len()],
-                ),
-                &self.device,
-            );
-            let scale = (width as f32).sqrt();
-            table.weight.val().select(0, ids).mul_scalar(scale)
-        };
-        Ok(Embedded {
-            embs,
-            valid: masks.to_vec(),
+        Ok(match ids {
+            None => Tensor::zeros([0, width], (&self.device, self.dtype)),
+            Some(ids) => {
+                let scale = (width as f32).sqrt();
+                table.weight.val().select(0, ids.clone()).mul_scalar(scale)
+            }
         })
     }
 
@@ -129,23 +153,50 @@ impl PiModel {
         tokens: &[u32],
         token_masks: &[bool],
     ) -> Result<Embedded> {
+        self.check_images(images)?;
+        check_finite("images", images)?;
+        if tokens.len() != token_masks.len() {
+            return Err(shape_err("token masks", tokens.len(), token_masks.len()));
+        }
+        let ids = self.token_ids(tokens)?;
+        self.embed_frame_ids(images, img_masks, ids.as_ref(), token_masks)
+    }
+
+    /// [`PiModel::embed_frame`] with the ids already uploaded ([`PiModel::token_ids`]) and the
+    /// pixels already checked: no uploads and no device reads, so a recorded frame encode can
+    /// run it over buffers refreshed in place.
+    ///
+    /// # Errors
+    /// Mask lengths that disagree with the images or the ids.
+    pub fn embed_frame_ids(
+        &self,
+        images: &Tensor<4>,
+        img_masks: &[bool],
+        ids: Option<&Tensor<1, Int>>,
+        token_masks: &[bool],
+    ) -> Result<Embedded> {
         let ncam = images.dims()[0];
         if img_masks.len() != ncam {
             return Err(shape_err("image masks", ncam, img_masks.len()));
         }
-        let img = self.embed_images(images)?;
+        let n_ids = ids.map_or(0, |t| t.dims()[0]);
+        if n_ids != token_masks.len() {
+            return Err(shape_err("token masks", n_ids, token_masks.len()));
+        }
+        self.check_images(images)?;
+        let pg = &self.paligemma_with_expert.paligemma;
+        let feats = pg.vision_tower.forward(images.clone().cast(self.dtype))?;
+        let img = linear(&pg.multi_modal_projector, feats);
         let [_, n, w] = img.dims();
-        let text = self.embed_text(tokens, token_masks)?;
         let mut valid: Vec<bool> = img_masks
             .iter()
             .flat_map(|&m| std::iter::repeat_n(m, n))
             .collect();
-        valid.extend_from_slice(&text.valid);
+        valid.extend_from_slice(token_masks);
         let img = img.reshape([ncam * n, w]);
-        let embs = if tokens.is_empty() {
-            img
-        } else {
-            Tensor::cat(vec![img, text.embs], 0)
+        let embs = match ids {
+            None => img,
+            Some(_) => Tensor::cat(vec![img, self.embed_ids(ids)?], 0),
         };
         Ok(Embedded { embs, valid })
     }
@@ -214,6 +265,59 @@ impl PiModel {
             positions,
             context,
             &self.rope,
+            self.dtype,
+        )
+    }
+
+    /// The mask and RoPE rows of a segment with `valid` tokens at `positions` over `context`
+    /// (checked: positions inside the RoPE table, the context's geometry), for
+    /// [`PiModel::encode_segment_planned`].
+    ///
+    /// # Errors
+    /// `valid` and `positions` of different lengths; a position outside the table; a context
+    /// of the wrong geometry.
+    pub fn segment_plan(
+        &self,
+        valid: &[bool],
+        positions: &[usize],
+        context: Option<&Context>,
+    ) -> Result<SegmentPlan> {
+        if valid.len() != positions.len() {
+            return Err(shape_err("segment positions", valid.len(), positions.len()));
+        }
+        if let Some(c) = context {
+            self.check_context(c)?;
+        }
+        self.check_positions(positions)?;
+        let cv: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
+        Ok(SegmentPlan::new(cv, valid, positions, &self.rope, &self.device))
+    }
+
+    /// [`PiModel::encode_segment`] with its mask and RoPE rows from `plan` (made for a context
+    /// of `context`'s validity): no uploads and no device reads, so it can be recorded.
+    ///
+    /// # Errors
+    /// `embs` or `context` not the shape `plan` was made for.
+    pub fn encode_segment_planned(
+        &self,
+        embs: Tensor<2>,
+        plan: &SegmentPlan,
+        context: Option<&Context>,
+    ) -> Result<SegmentKv> {
+        let width = self.config.arch.vlm_gemma.width;
+        check_segment(&embs, plan.valid(), plan.positions(), width)?;
+        if !plan.fits(context) {
+            return Err(shape_err(
+                "segment plan context",
+                "the context the plan was made for",
+                context.map_or(0, Context::len),
+            ));
+        }
+        encode_layers_planned(
+            &self.paligemma_with_expert.paligemma.language_model.layers,
+            embs,
+            plan,
+            context,
             self.dtype,
         )
     }

@@ -11,7 +11,7 @@ mod model;
 pub mod paths;
 pub(crate) mod sample;
 
-pub use context::{Context, LayerKv, SegmentKv};
+pub use context::{Context, LayerKv, SegmentKv, SegmentPlan};
 pub use forward::{ConcatAttention, Embedded, StepConstants, SuffixAttention};
 pub use head::{Pi0Head, Pi05Head, PiHead, Suffix};
 pub use infer::reconcile;

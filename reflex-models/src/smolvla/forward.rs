@@ -7,7 +7,7 @@ use reflex_kernels::{linear, rope};
 
 use super::model::SmolVlaModel;
 use crate::error::{ModelError, Result};
-use crate::pi0::context::{check_segment, encode_layers};
+use crate::pi0::context::{SegmentPlan, check_segment, encode_layers, encode_layers_planned};
 use crate::pi0::forward::{check_finite, shape_err};
 use crate::pi0::{Context, Embedded, FrameInputs, LayerKv, PiHead, SegmentKv};
 
@@ -23,6 +23,13 @@ impl SmolVlaModel {
     /// # Errors
     /// Wrong image shape; NaN/Inf pixels.
     pub fn embed_images(&self, images: &Tensor<4>) -> Result<Tensor<3>> {
+        self.check_images(images)?;
+        check_finite("images", images)?;
+        self.embed_checked_images(images)
+    }
+
+    /// `images` is `[Ncam ≥ 1, channels, S, S]`.
+    fn check_images(&self, images: &Tensor<4>) -> Result<()> {
         let v = &self.arch.vision;
         let (c, s) = (v.num_channels, v.image_size);
         let d = images.dims();
@@ -38,15 +45,18 @@ impl SmolVlaModel {
                 d,
             ));
         }
-        check_finite("images", images)?;
+        Ok(())
+    }
+
+    fn embed_checked_images(&self, images: &Tensor<4>) -> Result<Tensor<3>> {
         let vlm = &self.vlm_with_expert.vlm;
         let feats = vlm.vision_model.forward(images.clone().cast(self.dtype))?;
         let scale = (self.arch.text.width as f64).sqrt() as f32;
         Ok(vlm.connector.forward(feats).mul_scalar(scale))
     }
 
-    /// Raw token embeddings `embed_tokens[id]` (unscaled), `[L, text_width]`.
-    fn token_rows(&self, tokens: &[u32]) -> Result<Tensor<2>> {
+    /// `tokens` checked against the vocabulary and uploaded (`None` for no tokens).
+    fn upload_ids(&self, tokens: &[u32]) -> Result<Option<Tensor<1, Int>>> {
         let vocab = self.arch.vocab_size;
         if let Some((index, &id)) = tokens
             .iter()
@@ -55,10 +65,23 @@ impl SmolVlaModel {
         {
             return Err(ModelError::TokenOutOfRange { id, index, vocab });
         }
+        Ok((!tokens.is_empty()).then(|| {
+            Tensor::<1, Int>::from_data(
+                TensorData::new(
+                    tokens.iter().map(|&t| i64::from(t)).collect::<Vec<_>>(),
+                    [tokens.len()],
+                ),
+                &self.device,
+            )
+        }))
+    }
+
+    /// Raw token embeddings `embed_tokens[id]` (unscaled) of uploaded ids, `[L, text_width]`.
+    fn id_rows(&self, ids: Option<&Tensor<1, Int>>) -> Result<Tensor<2>> {
         let width = self.arch.text.width;
-        if tokens.is_empty() {
+        let Some(ids) = ids else {
             return Ok(Tensor::zeros([0, width], (&self.device, self.dtype)));
-        }
+        };
         let table = self
             .vlm_with_expert
             .vlm
@@ -66,14 +89,7 @@ impl SmolVlaModel {
             .embed_tokens
             .as_ref()
             .ok_or_else(|| ModelError::Config("the VLM has no token embedding".into()))?;
-        let ids = Tensor::<1, Int>::from_data(
-            TensorData::new(
-                tokens.iter().map(|&t| i64::from(t)).collect::<Vec<_>>(),
-                [tokens.len()],
-            ),
-            &self.device,
-        );
-        Ok(table.weight.val().select(0, ids))
+        Ok(table.weight.val().select(0, ids.clone()))
     }
 
     /// Language-token embeddings, `embed_tokens[id] · √text_width` (the Llama embedding itself
@@ -86,10 +102,28 @@ impl SmolVlaModel {
             return Err(shape_err("token masks", tokens.len(), masks.len()));
         }
         let scale = (self.arch.text.width as f64).sqrt() as f32;
+        let rows = self.id_rows(self.upload_ids(tokens)?.as_ref())?;
         Ok(Embedded {
-            embs: self.token_rows(tokens)?.mul_scalar(scale),
+            embs: rows.mul_scalar(scale),
             valid: masks.to_vec(),
         })
+    }
+
+    /// The ids a frame's embedding looks up, checked and uploaded in one `[3 + L]` (or `[L]`)
+    /// tensor: the image special tokens `<fake_token_around_image>`, `<global-img>`,
+    /// `<fake_token_around_image>` (with `add_image_special_tokens`), then `tokens`. What
+    /// [`SmolVlaModel::embed_frame_ids`] reads.
+    ///
+    /// # Errors
+    /// An id outside the vocabulary.
+    pub fn frame_ids(&self, tokens: &[u32]) -> Result<Option<Tensor<1, Int>>> {
+        let mut ids = Vec::with_capacity(tokens.len() + 3);
+        if let Some(s) = self.arch.image_special_tokens {
+            let (f, g) = (s.fake_image_token_id, s.global_image_token_id);
+            ids.extend([f, g, f]);
+        }
+        ids.extend_from_slice(tokens);
+        self.upload_ids(&ids)
     }
 
     /// One frame's tokens: for every camera in order its image tokens (inheriting the camera's
@@ -107,22 +141,52 @@ impl SmolVlaModel {
         tokens: &[u32],
         token_masks: &[bool],
     ) -> Result<Embedded> {
+        self.check_images(images)?;
+        check_finite("images", images)?;
+        if tokens.len() != token_masks.len() {
+            return Err(shape_err("token masks", tokens.len(), token_masks.len()));
+        }
+        let ids = self.frame_ids(tokens)?;
+        self.embed_frame_ids(images, img_masks, ids.as_ref(), token_masks)
+    }
+
+    /// [`SmolVlaModel::embed_frame`] with the ids already uploaded
+    /// ([`SmolVlaModel::frame_ids`]) and the pixels already checked: no uploads and no device
+    /// reads, so a recorded frame encode can run it over buffers refreshed in place.
+    ///
+    /// # Errors
+    /// Mask lengths that disagree with the images or the ids.
+    pub fn embed_frame_ids(
+        &self,
+        images: &Tensor<4>,
+        img_masks: &[bool],
+        ids: Option<&Tensor<1, Int>>,
+        token_masks: &[bool],
+    ) -> Result<Embedded> {
         let ncam = images.dims()[0];
         if img_masks.len() != ncam {
             return Err(shape_err("image masks", ncam, img_masks.len()));
         }
-        let img = self.embed_images(images)?;
+        self.check_images(images)?;
+        let specials = usize::from(self.arch.image_special_tokens.is_some()) * 3;
+        let n_ids = ids.map_or(0, |t| t.dims()[0]);
+        if n_ids != specials + token_masks.len() {
+            return Err(shape_err(
+                "frame ids",
+                specials + token_masks.len(),
+                n_ids,
+            ));
+        }
+        let img = self.embed_checked_images(images)?;
         let [_, n, w] = img.dims();
-        let text = self.embed_text(tokens, token_masks)?;
+        let rows = self.id_rows(ids)?;
+        let scale = (self.arch.text.width as f64).sqrt() as f32;
+        let text = rows
+            .clone()
+            .narrow(0, specials, token_masks.len())
+            .mul_scalar(scale);
+        let special = (specials > 0).then(|| (rows.clone().narrow(0, 0, 2), rows.narrow(0, 2, 1)));
         let (mut parts, mut valid) = (Vec::new(), Vec::new());
-        let special = match self.arch.image_special_tokens {
-            Some(s) => {
-                let (f, g) = (s.fake_image_token_id, s.global_image_token_id);
-                let rows = self.token_rows(&[f, g, f])?;
-                Some((rows.clone().narrow(0, 0, 2), rows.narrow(0, 2, 1)))
-            }
-            None => None,
-        };
         for (cam, &mask) in img_masks.iter().enumerate() {
             if let Some((start, _)) = &special {
                 parts.push(start.clone());
@@ -135,10 +199,10 @@ impl SmolVlaModel {
                 valid.push(true);
             }
         }
-        if !tokens.is_empty() {
-            parts.push(text.embs);
+        if !token_masks.is_empty() {
+            parts.push(text);
         }
-        valid.extend_from_slice(&text.valid);
+        valid.extend_from_slice(token_masks);
         Ok(Embedded {
             embs: Tensor::cat(parts, 0),
             valid,
@@ -229,6 +293,57 @@ impl SmolVlaModel {
             positions,
             context,
             &self.rope,
+            self.dtype,
+        )
+    }
+
+    /// The mask and RoPE rows of a segment with `valid` tokens at `positions` over `context`
+    /// (checked), for [`SmolVlaModel::encode_segment_planned`].
+    ///
+    /// # Errors
+    /// `valid` and `positions` of different lengths; a position outside the table; a context
+    /// of the wrong geometry.
+    pub fn segment_plan(
+        &self,
+        valid: &[bool],
+        positions: &[usize],
+        context: Option<&Context>,
+    ) -> Result<SegmentPlan> {
+        if valid.len() != positions.len() {
+            return Err(shape_err("segment positions", valid.len(), positions.len()));
+        }
+        if let Some(c) = context {
+            self.check_context(c)?;
+        }
+        self.check_positions(positions)?;
+        let cv: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
+        Ok(SegmentPlan::new(cv, valid, positions, &self.rope, &self.device))
+    }
+
+    /// [`SmolVlaModel::encode_segment`] with its mask and RoPE rows from `plan`: no uploads and
+    /// no device reads, so it can be recorded.
+    ///
+    /// # Errors
+    /// `embs` or `context` not the shape `plan` was made for.
+    pub fn encode_segment_planned(
+        &self,
+        embs: Tensor<2>,
+        plan: &SegmentPlan,
+        context: Option<&Context>,
+    ) -> Result<SegmentKv> {
+        check_segment(&embs, plan.valid(), plan.positions(), self.arch.text.width)?;
+        if !plan.fits(context) {
+            return Err(shape_err(
+                "segment plan context",
+                "the context the plan was made for",
+                context.map_or(0, Context::len),
+            ));
+        }
+        encode_layers_planned(
+            &self.vlm_with_expert.vlm.text_model.layers,
+            embs,
+            plan,
+            context,
             self.dtype,
         )
     }

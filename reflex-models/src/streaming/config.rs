@@ -62,6 +62,14 @@ pub struct StreamConfig {
     /// never reports a buffer unique, so there every merge counts as a moved buffer and the loop
     /// always runs unrecorded.
     pub capture_loop: bool,
+    /// Record `observe`'s encode of a new frame (vision tower, projector, token lookup, the VLM
+    /// layers over `[P; frame]`) once as a device graph and replay it for every later frame of
+    /// the same layout (image shape, camera and token masks, pinned prefix): on CUDA one graph
+    /// launch replaces the encode's ~1,000 kernel launches. The first frame of a layout
+    /// encodes as usual, the second records. `FrameLocal` only (a `Causal` frame's context
+    /// changes with the window); Standard never encodes on observe. Off by default; on flex a
+    /// replay re-runs the same ops (same bits).
+    pub capture_observe: bool,
 }
 
 impl StreamConfig {
@@ -76,6 +84,7 @@ impl StreamConfig {
             steps: None,
             timed_stages: false,
             capture_loop: false,
+            capture_observe: false,
         }
     }
 
@@ -109,6 +118,12 @@ impl StreamConfig {
     /// With [`StreamConfig::capture_loop`] set.
     pub fn with_capture_loop(mut self, capture: bool) -> Self {
         self.capture_loop = capture;
+        self
+    }
+
+    /// With [`StreamConfig::capture_observe`] set.
+    pub fn with_capture_observe(mut self, capture: bool) -> Self {
+        self.capture_observe = capture;
         self
     }
 

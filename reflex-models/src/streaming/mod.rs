@@ -26,6 +26,10 @@
 //!   bitwise the plain loop (checked on CPU by the tests, on the GPU by `reflex selftest`). The
 //!   noise and the state are copied into buffers the recording owns; the merge runs outside it.
 //!   [`StreamingPolicy::loop_graph`] and [`PolicyStats::loop_replays`] tell what ran.
+//! - [`StreamConfig::capture_observe`]: `observe`'s frame encode is recorded the same way, once
+//!   per frame layout (`FrameLocal`), its pixels and token ids copied into buffers the recording
+//!   owns, its mask and RoPE rows made before recording ([`crate::pi0::SegmentPlan`]);
+//!   [`StreamingPolicy::encode_graph`] and [`PolicyStats::encode_replays`] tell what ran.
 //! - [`StreamingPolicy::memory_report`], [`StreamingPolicy::stats`],
 //!   [`StreamingPolicy::set_strategy`]; [`ablation`] runs the paper's cache ablation.
 //!
@@ -164,6 +168,7 @@
 
 mod ablation;
 mod captured;
+mod captured_encode;
 mod config;
 mod encode;
 mod error;

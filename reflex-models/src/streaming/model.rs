@@ -8,13 +8,14 @@
 //! timestep-independent work ([`StreamingModel::begin_chunk`]).
 
 use burn::prelude::*;
-use burn::tensor::DType;
+use burn::tensor::{DType, Int};
 use reflex_cache::{RopeTable, SuffixRule};
 
 use crate::config::PiVariant;
 use crate::error::{ModelError, Result};
 use crate::pi0::{
-    Context, Embedded, FrameInputs, LayerKv, Noise, PiModel, StepConstants, SuffixAttention,
+    Context, Embedded, FrameInputs, LayerKv, Noise, PiModel, SegmentKv, SegmentPlan,
+    StepConstants, SuffixAttention,
 };
 use crate::smolvla::{CrossKv, SmolVlaModel};
 
@@ -179,6 +180,52 @@ pub trait StreamingModel: Send + Sync + 'static {
     /// # Errors
     /// As the model's `embed_frame`.
     fn embed_frame(&self, frame: &FrameInputs) -> Result<Embedded>;
+
+    /// The token ids [`StreamingModel::embed_frame_ids`] reads for `frame`, checked and
+    /// uploaded (`None`: it reads none). What a recorded frame encode refreshes in place.
+    ///
+    /// # Errors
+    /// An id outside the vocabulary.
+    fn frame_ids(&self, frame: &FrameInputs) -> Result<Option<Tensor<1, Int>>>;
+
+    /// [`StreamingModel::embed_frame`] from `images` (pixels already checked, as
+    /// [`StreamingModel::frame_validity`] does) and `ids` from [`StreamingModel::frame_ids`],
+    /// with the frame's masks: no uploads and no device reads, so it can be recorded. The same
+    /// ops as `embed_frame`, which runs through it.
+    ///
+    /// # Errors
+    /// Masks that disagree with the images or the ids.
+    fn embed_frame_ids(
+        &self,
+        images: &Tensor<4>,
+        image_masks: &[bool],
+        ids: Option<&Tensor<1, Int>>,
+        token_masks: &[bool],
+    ) -> Result<Embedded>;
+
+    /// The mask and RoPE rows a segment encode over `context` reads, on the device.
+    ///
+    /// # Errors
+    /// Lengths that disagree; a position outside the RoPE table; a context of the wrong
+    /// geometry.
+    fn segment_plan(
+        &self,
+        valid: &[bool],
+        positions: &[usize],
+        context: Option<&Context>,
+    ) -> Result<SegmentPlan>;
+
+    /// [`StreamingModel::encode_segment`] reading `plan` (no uploads, no device reads): the
+    /// same ops.
+    ///
+    /// # Errors
+    /// `embs` or `context` not what `plan` was made for.
+    fn encode_segment_planned(
+        &self,
+        embs: Tensor<2>,
+        plan: &SegmentPlan,
+        context: Option<&Context>,
+    ) -> Result<SegmentKv>;
 
     /// Embeddings of a text-only segment (the pinned instruction `P`).
     ///
@@ -362,6 +409,38 @@ impl StreamingModel for PiModel {
         PiModel::embed_text(self, tokens, masks)
     }
 
+    fn frame_ids(&self, frame: &FrameInputs) -> Result<Option<Tensor<1, Int>>> {
+        PiModel::token_ids(self, &frame.tokens)
+    }
+
+    fn embed_frame_ids(
+        &self,
+        images: &Tensor<4>,
+        image_masks: &[bool],
+        ids: Option<&Tensor<1, Int>>,
+        token_masks: &[bool],
+    ) -> Result<Embedded> {
+        PiModel::embed_frame_ids(self, images, image_masks, ids, token_masks)
+    }
+
+    fn segment_plan(
+        &self,
+        valid: &[bool],
+        positions: &[usize],
+        context: Option<&Context>,
+    ) -> Result<SegmentPlan> {
+        PiModel::segment_plan(self, valid, positions, context)
+    }
+
+    fn encode_segment_planned(
+        &self,
+        embs: Tensor<2>,
+        plan: &SegmentPlan,
+        context: Option<&Context>,
+    ) -> Result<SegmentKv> {
+        PiModel::encode_segment_planned(self, embs, plan, context)
+    }
+
     fn encode_segment(
         &self,
         embs: Tensor<2>,
@@ -533,6 +612,38 @@ impl StreamingModel for SmolVlaModel {
 
     fn embed_text(&self, tokens: &[u32], masks: &[bool]) -> Result<Embedded> {
         SmolVlaModel::embed_text(self, tokens, masks)
+    }
+
+    fn frame_ids(&self, frame: &FrameInputs) -> Result<Option<Tensor<1, Int>>> {
+        SmolVlaModel::frame_ids(self, &frame.tokens)
+    }
+
+    fn embed_frame_ids(
+        &self,
+        images: &Tensor<4>,
+        image_masks: &[bool],
+        ids: Option<&Tensor<1, Int>>,
+        token_masks: &[bool],
+    ) -> Result<Embedded> {
+        SmolVlaModel::embed_frame_ids(self, images, image_masks, ids, token_masks)
+    }
+
+    fn segment_plan(
+        &self,
+        valid: &[bool],
+        positions: &[usize],
+        context: Option<&Context>,
+    ) -> Result<SegmentPlan> {
+        SmolVlaModel::segment_plan(self, valid, positions, context)
+    }
+
+    fn encode_segment_planned(
+        &self,
+        embs: Tensor<2>,
+        plan: &SegmentPlan,
+        context: Option<&Context>,
+    ) -> Result<SegmentKv> {
+        SmolVlaModel::encode_segment_planned(self, embs, plan, context)
     }
 
     fn encode_segment(

@@ -5,18 +5,22 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
 use burn::prelude::*;
+use reflex_cache::positions::encode_positions;
 use reflex_cache::{
     CacheLayout, HistoryPolicy, KvCache, KvShape, Mask, MaskBuilder, MergedContext, Regions,
     mask_tensor,
 };
 
 use super::captured::{CapturedLoop, LoopFn, LoopInputs, LoopKey};
+use super::captured_encode::{CapturedEncode, EncodeFn, EncodeInputs, EncodeKey};
 use super::encode::{Encoded, Older, Prefix, encode_frame, encode_prefix, encode_window};
 use super::error::StreamError;
 use super::report::{ActTiming, Chunk, MemoryReport, Observed, PolicyStats};
 use super::window::{Frame, StoredFrame, causal_drift};
 use super::{ModelGeometry, Strategy, StreamConfig, StreamingModel};
-use crate::pi0::{Context, LayerKv, Noise, StepConstants, SuffixAttention, euler_times};
+use crate::pi0::{
+    Context, FrameInputs, LayerKv, Noise, SegmentKv, StepConstants, SuffixAttention, euler_times,
+};
 
 /// Locks a mutex, recovering from poisoning: every critical section below only calls fallible
 /// cache methods that validate before they write, so a panic elsewhere cannot leave the state
@@ -31,6 +35,8 @@ struct State {
     cache: KvCache,
     /// `None` until `reset` when `L > 0`.
     prefix: Option<Prefix>,
+    /// Bumped by every `reset`: a recorded frame encode holds the prefix it was recorded over.
+    prefix_generation: u64,
     /// The window, oldest first (at most `N`). With a strategy that encodes on observe it is in
     /// step with the cache's ring: frame `i` here is the ring's logical frame `i`.
     window: VecDeque<StoredFrame>,
@@ -105,8 +111,18 @@ pub struct StreamingPolicy<M: StreamingModel> {
     act_lock: Mutex<()>,
     /// The captured loop (`capture_loop`); declared before `state` so that it drops first.
     captured: Mutex<LoopSlot>,
+    /// The captured frame encode (`capture_observe`); used under `observe_lock`.
+    captured_encode: Mutex<EncodeSlot>,
     /// Shared with a captured loop's closure, which reads and writes the merged buffers.
     state: Arc<Mutex<State>>,
+}
+
+/// The last frame's encode key and the recorded encode, if any.
+#[derive(Default)]
+struct EncodeSlot {
+    /// The key of the last frame that encoded unrecorded: a second frame with it records.
+    seen: Option<EncodeKey>,
+    recorded: Option<CapturedEncode>,
 }
 
 /// The last chunk's loop key and the recorded loop, if any.
@@ -169,9 +185,11 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             observe_lock: Mutex::new(()),
             act_lock: Mutex::new(()),
             captured: Mutex::new(LoopSlot::default()),
+            captured_encode: Mutex::new(EncodeSlot::default()),
             state: Arc::new(Mutex::new(State {
                 cache,
                 prefix,
+                prefix_generation: 0,
                 window: VecDeque::with_capacity(config.max_frames),
                 strategy: config.strategy,
                 next_index: 0,
@@ -245,6 +263,16 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             .map(CapturedLoop::is_hardware)
     }
 
+    /// `Some(true)` while a recorded frame encode replays as one device graph, `Some(false)`
+    /// while it replays by re-running its ops, `None` when none is recorded
+    /// ([`StreamConfig::capture_observe`]).
+    pub fn encode_graph(&self) -> Option<bool> {
+        lock(&self.captured_encode)
+            .recorded
+            .as_ref()
+            .map(CapturedEncode::is_hardware)
+    }
+
     /// Tests: `D` writes so far that would have copied a shared buffer (flex only).
     #[cfg(test)]
     pub(crate) fn shared_writes(&self) -> usize {
@@ -310,6 +338,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             }
         };
         st.prefix = Some(prefix);
+        st.prefix_generation += 1;
         let dropped = st.window.len() as u64;
         st.window.clear();
         st.stats.frames_evicted += dropped;
@@ -341,7 +370,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         // What the encode needs, snapshotted (tensor handles, no copies). Only observe writes
         // the ring while a strategy encodes on observe, and observes are serialised, so the
         // snapshot is still the window when the frame is committed.
-        let (prefix, strategy, older) = {
+        let (prefix, strategy, older, generation) = {
             let st = lock(&self.state);
             let prefix = st.prefix(&self.layout)?;
             let older = if st.strategy.encodes_on_observe()
@@ -351,17 +380,23 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             } else {
                 Vec::new()
             };
-            (prefix, st.strategy, older)
+            (prefix, st.strategy, older, st.prefix_generation)
         };
         let encoded = if strategy.encodes_on_observe() {
-            let e = encode_frame(
-                model,
-                &prefix,
-                self.config.history,
-                &older,
-                &frame.inputs,
-                &valid,
-            )?;
+            let e = if self.config.capture_observe
+                && self.config.history == HistoryPolicy::FrameLocal
+            {
+                self.encode_recorded(&prefix, generation, &frame.inputs, &valid)?
+            } else {
+                encode_frame(
+                    model,
+                    &prefix,
+                    self.config.history,
+                    &older,
+                    &frame.inputs,
+                    &valid,
+                )?
+            };
             // Drop the views of older ring slots before the push writes the ring in place.
             drop(older);
             self.settle()?;
@@ -396,6 +431,96 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             encoded: strategy.encodes_on_observe(),
             time: start.elapsed(),
         })
+    }
+
+    /// A `FrameLocal` frame encode through the recorded graph of its layout
+    /// ([`StreamConfig::capture_observe`]): replayed when recorded, recorded on the layout's
+    /// second frame, otherwise (and whenever recording fails) the plain [`encode_frame`].
+    /// Called under the observe lock.
+    fn encode_recorded(
+        &self,
+        prefix: &Prefix,
+        generation: u64,
+        inputs: &FrameInputs,
+        valid: &[bool],
+    ) -> Result<Encoded, StreamError> {
+        let model = self.model.as_ref();
+        let plain = || encode_frame(model, prefix, HistoryPolicy::FrameLocal, &[], inputs, valid);
+        let ids = model.frame_ids(inputs)?;
+        let key = EncodeKey {
+            image_dims: inputs.images.dims(),
+            image_masks: inputs.image_masks.clone(),
+            token_masks: inputs.token_masks.clone(),
+            ids_len: ids.as_ref().map_or(0, |i| i.dims()[0]),
+            prefix_generation: generation,
+            thread: std::thread::current().id(),
+        };
+        let positions =
+            encode_positions::<&[bool]>(HistoryPolicy::FrameLocal, &prefix.valid, &[], valid);
+        let encoded = |layers| Encoded {
+            seg: SegmentKv {
+                layers,
+                positions: positions.clone(),
+                valid: valid.to_vec(),
+            },
+            encoded_over: Vec::new(),
+        };
+        let mut slot = lock(&self.captured_encode);
+        if let Some(rec) = slot.recorded.as_mut().filter(|r| r.key == key) {
+            if let Some(layers) = rec.replay(inputs.images.clone(), ids.clone()) {
+                lock(&self.state).stats.encode_replays += 1;
+                return Ok(encoded(layers));
+            }
+            // An input buffer was shared (or the re-run failed): start over, unrecorded.
+            *slot = EncodeSlot::default();
+            return plain();
+        }
+        slot.recorded = None;
+        if slot.seen.as_ref() != Some(&key) {
+            slot.seen = Some(key);
+            return plain();
+        }
+        // Second frame of this layout: record, then replay for this frame's K/V.
+        let buffers = Arc::new(Mutex::new(EncodeInputs::copy_of(&inputs.images, ids.as_ref())));
+        // Made here, outside the recording: the graph reads these buffers, it uploads nothing.
+        let plan = model.segment_plan(valid, &positions, prefix.context.as_ref())?;
+        let run: EncodeFn = {
+            let (model, buffers) = (Arc::clone(&self.model), Arc::clone(&buffers));
+            let context = prefix.context.clone();
+            let (image_masks, token_masks) =
+                (inputs.image_masks.clone(), inputs.token_masks.clone());
+            Box::new(move || {
+                let (images, ids) = {
+                    let b = lock(&buffers);
+                    (b.images.clone(), b.ids.clone())
+                };
+                let emb = model
+                    .embed_frame_ids(&images, &image_masks, ids.as_ref(), &token_masks)
+                    .ok()?;
+                model
+                    .encode_segment_planned(emb.embs, &plan, context.as_ref())
+                    .ok()
+                    .map(|seg| seg.layers)
+            })
+        };
+        let recorded = CapturedEncode::record(key, buffers, run, model.device())
+            .and_then(|mut rec| rec.replay(inputs.images.clone(), ids).map(|l| (rec, l)));
+        match recorded {
+            Some((rec, layers)) => {
+                {
+                    let mut st = lock(&self.state);
+                    st.stats.encode_captures += 1;
+                    st.stats.encode_replays += 1;
+                }
+                slot.recorded = Some(rec);
+                Ok(encoded(layers))
+            }
+            // The recording's run failed: the plain path reports why.
+            None => {
+                slot.seen = None;
+                plain()
+            }
+        }
     }
 
     /// Switches the strategy. Moving from Standard to a strategy that encodes on observe

@@ -92,6 +92,10 @@ pub struct PolicyStats {
     pub loop_captures: u64,
     /// Chunks whose loop ran as a replay of a recorded graph (the recording chunk included).
     pub loop_replays: u64,
+    /// Frame encodes recorded as a device graph ([`StreamConfig::capture_observe`](super::StreamConfig::capture_observe)).
+    pub encode_captures: u64,
+    /// Frames whose encode ran as a replay of a recorded graph (the recording frame included).
+    pub encode_replays: u64,
 }
 
 /// Bytes held per region of the policy's state (persistent buffers only; the transient

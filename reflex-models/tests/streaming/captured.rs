@@ -112,3 +112,77 @@ fn a_new_layout_or_strategy_records_again() {
     p.act(short.as_ref(), steps[6].noise.clone()).unwrap();
     assert_eq!(p.stats().loop_replays, 3);
 }
+
+/// The captured frame encode (`StreamConfig::capture_observe`), with the loop captured too:
+/// bitwise the plain policy at every chunk while the pixels change (an encode fed stale pixels
+/// gives another frame's K/V, hence other actions), one recording, and every frame after the
+/// first of its layout replayed.
+fn captured_encode_equals_plain<M: Dense + 'static>(name: &str, model: Arc<M>) {
+    let n = 2;
+    let cfg = config(model.as_ref(), n, 0);
+    let plain = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
+    let captured = StreamingPolicy::new(
+        Arc::clone(&model),
+        cfg.with_capture_loop(true).with_capture_observe(true),
+    )
+    .unwrap();
+    let steps = steady_stream(model.as_ref(), 3 * n + 2, 11);
+    for (i, s) in steps.iter().enumerate() {
+        plain.observe(s.frame.clone()).unwrap();
+        captured.observe(s.frame.clone()).unwrap();
+        let p = plain.act(s.state.as_ref(), s.noise.clone()).unwrap();
+        let c = captured.act(s.state.as_ref(), s.noise.clone()).unwrap();
+        assert_bitwise(
+            &c.actions,
+            &p.actions,
+            &format!("{name} chunk {i}: captured encode vs plain"),
+        );
+    }
+    let stats = captured.stats();
+    assert_eq!(stats.encode_captures, 1, "{name}: one recording");
+    assert_eq!(stats.encode_replays, (steps.len() - 1) as u64, "{name}");
+    assert_eq!(stats.frame_encodes, steps.len() as u64, "{name}");
+    assert_eq!(captured.encode_graph(), Some(false), "CPU: replays re-run the ops");
+    assert_eq!(plain.stats().encode_captures, 0);
+    assert_eq!(plain.encode_graph(), None);
+}
+
+#[test]
+fn captured_encode_is_bitwise_the_plain_encode() {
+    let device = Device::flex();
+    captured_encode_equals_plain("pi0", load_pi("pi0", &device));
+    captured_encode_equals_plain("pi05", load_pi("pi05", &device));
+    captured_encode_equals_plain("smolvla", load_smolvla(&device));
+}
+
+#[test]
+fn a_new_frame_layout_records_the_encode_again() {
+    let device = Device::flex();
+    let model = load_pi("pi0", &device);
+    let cfg = config(model.as_ref(), 1, 0).with_capture_observe(true);
+    let p = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
+    let steps = steady_stream(model.as_ref(), 6, 5);
+    p.observe(steps[0].frame.clone()).unwrap(); // first of its layout: plain
+    p.observe(steps[1].frame.clone()).unwrap(); // second: records
+    p.observe(steps[2].frame.clone()).unwrap(); // replays
+    assert_eq!((p.stats().encode_captures, p.stats().encode_replays), (1, 2));
+    // Another token mask is another layout: plain, then recorded again.
+    let flip = |i: usize| {
+        let mut f = steps[i].frame.clone();
+        let last = f.inputs.token_masks.len() - 1;
+        f.inputs.token_masks[last] = !f.inputs.token_masks[last];
+        f
+    };
+    p.observe(flip(3)).unwrap();
+    assert_eq!((p.stats().encode_captures, p.stats().encode_replays), (1, 2));
+    p.observe(flip(4)).unwrap();
+    assert_eq!((p.stats().encode_captures, p.stats().encode_replays), (2, 3));
+    // NaiveCache encodes on observe too and shares the recording.
+    p.set_strategy(Strategy::NaiveCache).unwrap();
+    p.observe(flip(5)).unwrap();
+    assert_eq!((p.stats().encode_captures, p.stats().encode_replays), (2, 4));
+    // Standard stores frames only.
+    p.set_strategy(Strategy::Standard).unwrap();
+    p.observe(flip(5)).unwrap();
+    assert_eq!(p.stats().encode_replays, 4);
+}

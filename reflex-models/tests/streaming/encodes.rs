@@ -6,12 +6,13 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use burn::prelude::*;
-use burn::tensor::DType;
+use burn::tensor::{DType, Int};
 use reflex_cache::{RopeTable, SuffixRule};
 use reflex_models::PiModel;
 use reflex_models::Result;
 use reflex_models::pi0::{
-    Context, Embedded, FrameInputs, LayerKv, Noise, SegmentKv, StepConstants, SuffixAttention,
+    Context, Embedded, FrameInputs, LayerKv, Noise, SegmentKv, SegmentPlan, StepConstants,
+    SuffixAttention,
 };
 use reflex_models::streaming::{ModelGeometry, Strategy, StreamingModel, StreamingPolicy};
 
@@ -73,6 +74,37 @@ impl StreamingModel for Counting {
     ) -> Result<SegmentKv> {
         self.segments.fetch_add(1, Ordering::Relaxed);
         StreamingModel::encode_segment(self.inner.as_ref(), embs, valid, positions, context)
+    }
+    // The recordable forms run the VLM too: counted with the plain ones.
+    fn frame_ids(&self, frame: &FrameInputs) -> Result<Option<Tensor<1, Int>>> {
+        self.inner.frame_ids(frame)
+    }
+    fn embed_frame_ids(
+        &self,
+        images: &Tensor<4>,
+        image_masks: &[bool],
+        ids: Option<&Tensor<1, Int>>,
+        token_masks: &[bool],
+    ) -> Result<Embedded> {
+        self.frames.fetch_add(1, Ordering::Relaxed);
+        StreamingModel::embed_frame_ids(self.inner.as_ref(), images, image_masks, ids, token_masks)
+    }
+    fn segment_plan(
+        &self,
+        valid: &[bool],
+        positions: &[usize],
+        context: Option<&Context>,
+    ) -> Result<SegmentPlan> {
+        StreamingModel::segment_plan(self.inner.as_ref(), valid, positions, context)
+    }
+    fn encode_segment_planned(
+        &self,
+        embs: Tensor<2>,
+        plan: &SegmentPlan,
+        context: Option<&Context>,
+    ) -> Result<SegmentKv> {
+        self.segments.fetch_add(1, Ordering::Relaxed);
+        StreamingModel::encode_segment_planned(self.inner.as_ref(), embs, plan, context)
     }
     fn rotate(&self, x: Tensor<3>, positions: &[usize]) -> Result<Tensor<3>> {
         StreamingModel::rotate(self.inner.as_ref(), x, positions)
