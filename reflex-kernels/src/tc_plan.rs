@@ -455,7 +455,10 @@ mod tests {
         assert_eq!(p.grid()[1..], [7, 1]);
         let ctas = p.grid().iter().product::<u32>() as usize;
         let slots = H100_SMS * ATTN_CTAS_PER_SM;
-        assert!(ctas <= slots && ctas * 10 >= slots * 9, "{ctas} CTAs for {slots} slots");
+        assert!(
+            ctas <= slots && ctas * 10 >= slots * 9,
+            "{ctas} CTAs for {slots} slots"
+        );
         assert_eq!(p.partial_len(), p.splits * 408 * 258);
         assert_eq!(pi0_attention(40).partial_len(), 0);
     }

@@ -290,7 +290,13 @@ impl PiModel {
         }
         self.check_positions(positions)?;
         let cv: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
-        Ok(SegmentPlan::new(cv, valid, positions, &self.rope, &self.device))
+        Ok(SegmentPlan::new(
+            cv,
+            valid,
+            positions,
+            &self.rope,
+            &self.device,
+        ))
     }
 
     /// [`PiModel::encode_segment`] with its mask and RoPE rows from `plan` (made for a context

@@ -171,20 +171,18 @@ impl SmolVlaModel {
         let specials = usize::from(self.arch.image_special_tokens.is_some()) * 3;
         let n_ids = ids.map_or(0, |t| t.dims()[0]);
         if n_ids != specials + token_masks.len() {
-            return Err(shape_err(
-                "frame ids",
-                specials + token_masks.len(),
-                n_ids,
-            ));
+            return Err(shape_err("frame ids", specials + token_masks.len(), n_ids));
         }
         let img = self.embed_checked_images(images)?;
         let [_, n, w] = img.dims();
         let rows = self.id_rows(ids)?;
         let scale = (self.arch.text.width as f64).sqrt() as f32;
-        let text = rows
-            .clone()
-            .narrow(0, specials, token_masks.len())
-            .mul_scalar(scale);
+        // (burn refuses empty narrows: no text rows when there are no tokens)
+        let text = (!token_masks.is_empty()).then(|| {
+            rows.clone()
+                .narrow(0, specials, token_masks.len())
+                .mul_scalar(scale)
+        });
         let special = (specials > 0).then(|| (rows.clone().narrow(0, 0, 2), rows.narrow(0, 2, 1)));
         let (mut parts, mut valid) = (Vec::new(), Vec::new());
         for (cam, &mask) in img_masks.iter().enumerate() {
@@ -199,9 +197,7 @@ impl SmolVlaModel {
                 valid.push(true);
             }
         }
-        if !token_masks.is_empty() {
-            parts.push(text);
-        }
+        parts.extend(text);
         valid.extend_from_slice(token_masks);
         Ok(Embedded {
             embs: Tensor::cat(parts, 0),
@@ -317,7 +313,13 @@ impl SmolVlaModel {
         }
         self.check_positions(positions)?;
         let cv: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
-        Ok(SegmentPlan::new(cv, valid, positions, &self.rope, &self.device))
+        Ok(SegmentPlan::new(
+            cv,
+            valid,
+            positions,
+            &self.rope,
+            &self.device,
+        ))
     }
 
     /// [`SmolVlaModel::encode_segment`] with its mask and RoPE rows from `plan`: no uploads and

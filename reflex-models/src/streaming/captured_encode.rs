@@ -108,7 +108,11 @@ impl CapturedEncode {
     /// Refreshes the inputs with this frame's pixels and ids, replays, and returns copies of
     /// the per-layer K/V (`None`: an input buffer was shared, or the re-run failed; encode
     /// unrecorded).
-    pub fn replay(&mut self, images: Tensor<4>, ids: Option<Tensor<1, Int>>) -> Option<Vec<LayerKv>> {
+    pub fn replay(
+        &mut self,
+        images: Tensor<4>,
+        ids: Option<Tensor<1, Int>>,
+    ) -> Option<Vec<LayerKv>> {
         {
             let mut inputs = self.inputs.lock().ok()?;
             if !inputs.refresh(images, ids) {

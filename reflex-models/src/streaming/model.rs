@@ -14,8 +14,8 @@ use reflex_cache::{RopeTable, SuffixRule};
 use crate::config::PiVariant;
 use crate::error::{ModelError, Result};
 use crate::pi0::{
-    Context, Embedded, FrameInputs, LayerKv, Noise, PiModel, SegmentKv, SegmentPlan,
-    StepConstants, SuffixAttention,
+    Context, Embedded, FrameInputs, LayerKv, Noise, PiModel, SegmentKv, SegmentPlan, StepConstants,
+    SuffixAttention,
 };
 use crate::smolvla::{CrossKv, SmolVlaModel};
 

@@ -481,7 +481,10 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             return plain();
         }
         // Second frame of this layout: record, then replay for this frame's K/V.
-        let buffers = Arc::new(Mutex::new(EncodeInputs::copy_of(&inputs.images, ids.as_ref())));
+        let buffers = Arc::new(Mutex::new(EncodeInputs::copy_of(
+            &inputs.images,
+            ids.as_ref(),
+        )));
         // Made here, outside the recording: the graph reads these buffers, it uploads nothing.
         let plan = model.segment_plan(valid, &positions, prefix.context.as_ref())?;
         let run: EncodeFn = {

@@ -142,7 +142,11 @@ fn captured_encode_equals_plain<M: Dense + 'static>(name: &str, model: Arc<M>) {
     assert_eq!(stats.encode_captures, 1, "{name}: one recording");
     assert_eq!(stats.encode_replays, (steps.len() - 1) as u64, "{name}");
     assert_eq!(stats.frame_encodes, steps.len() as u64, "{name}");
-    assert_eq!(captured.encode_graph(), Some(false), "CPU: replays re-run the ops");
+    assert_eq!(
+        captured.encode_graph(),
+        Some(false),
+        "CPU: replays re-run the ops"
+    );
     assert_eq!(plain.stats().encode_captures, 0);
     assert_eq!(plain.encode_graph(), None);
 }
@@ -165,7 +169,10 @@ fn a_new_frame_layout_records_the_encode_again() {
     p.observe(steps[0].frame.clone()).unwrap(); // first of its layout: plain
     p.observe(steps[1].frame.clone()).unwrap(); // second: records
     p.observe(steps[2].frame.clone()).unwrap(); // replays
-    assert_eq!((p.stats().encode_captures, p.stats().encode_replays), (1, 2));
+    assert_eq!(
+        (p.stats().encode_captures, p.stats().encode_replays),
+        (1, 2)
+    );
     // Another token mask is another layout: plain, then recorded again.
     let flip = |i: usize| {
         let mut f = steps[i].frame.clone();
@@ -174,13 +181,22 @@ fn a_new_frame_layout_records_the_encode_again() {
         f
     };
     p.observe(flip(3)).unwrap();
-    assert_eq!((p.stats().encode_captures, p.stats().encode_replays), (1, 2));
+    assert_eq!(
+        (p.stats().encode_captures, p.stats().encode_replays),
+        (1, 2)
+    );
     p.observe(flip(4)).unwrap();
-    assert_eq!((p.stats().encode_captures, p.stats().encode_replays), (2, 3));
+    assert_eq!(
+        (p.stats().encode_captures, p.stats().encode_replays),
+        (2, 3)
+    );
     // NaiveCache encodes on observe too and shares the recording.
     p.set_strategy(Strategy::NaiveCache).unwrap();
     p.observe(flip(5)).unwrap();
-    assert_eq!((p.stats().encode_captures, p.stats().encode_replays), (2, 4));
+    assert_eq!(
+        (p.stats().encode_captures, p.stats().encode_replays),
+        (2, 4)
+    );
     // Standard stores frames only.
     p.set_strategy(Strategy::Standard).unwrap();
     p.observe(flip(5)).unwrap();
