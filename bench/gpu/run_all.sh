@@ -281,6 +281,18 @@ stage_selftest() {
     stash
 }
 
+# The profile and trace stages' short runs: the flags of run $1 (the window full before the
+# profiled chunk: warm-up >= N + 1); fails for an unknown run.
+short_run_args() {
+    case $1 in
+        pi0) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12" ;;
+        pi0_n1) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
+        pi05) echo "--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
+        smolvla) echo "--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
+        *) return 1 ;;
+    esac
+}
+
 # ncu with the range closed until the bench's extra chunk: only that chunk's kernels are profiled,
 # one at a time (gpu__time_duration only: one pass, no replay). The measured chunk before it runs
 # with ncu attached but not profiling; kernel_profile.py takes the gaps from its timings (profile_<run>.json).
@@ -289,13 +301,7 @@ stage_profile() {
     ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu /usr/local/cuda*/bin/ncu 2>/dev/null | head -1)
     for r in $PROFILE_RUNS; do
         if [ -z "$ncu" ] || [ ! -x "$BIN/reflex" ]; then skip "profile_$r" "no ncu or no $BIN/reflex"; continue; fi
-        case $r in
-            pi0) args="--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12" ;;
-            pi0_n1) args="--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
-            pi05) args="--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
-            smolvla) args="--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
-            *) skip "profile_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue ;;
-        esac
+        args=$(short_run_args "$r") || { skip "profile_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue; }
         t=$(allot "$T_PROFILE")
         if [ "$t" = 0 ]; then skip "profile_$r" budget; continue; fi
         # shellcheck disable=SC2086 # args are lists of flags
@@ -335,13 +341,7 @@ stage_trace() {
     build_ktrace
     for r in $PROFILE_RUNS; do
         if [ -z "$KTRACE_SO" ] || [ ! -x "$BIN/reflex" ]; then skip "trace_$r" "no ktrace.so or no $BIN/reflex"; continue; fi
-        case $r in
-            pi0) args="--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12" ;;
-            pi0_n1) args="--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
-            pi05) args="--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
-            smolvla) args="--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
-            *) skip "trace_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue ;;
-        esac
+        args=$(short_run_args "$r") || { skip "trace_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue; }
         t=$(allot "$T_PROFILE")
         if [ "$t" = 0 ]; then skip "trace_$r" budget; continue; fi
         # shellcheck disable=SC2086 # args are lists of flags

@@ -205,6 +205,55 @@ impl SegmentPlan {
     }
 }
 
+/// [`SegmentPlan::new`] after the checks both models make: `valid` and `positions` of one
+/// length, every position inside `rope_table`, a context of `(layers, kv_heads, head_dim)`.
+pub(crate) fn checked_plan(
+    valid: &[bool],
+    positions: &[usize],
+    context: Option<&Context>,
+    geometry: (usize, usize, usize),
+    rope_table: &RopeTable,
+    device: &Device,
+) -> Result<SegmentPlan> {
+    if valid.len() != positions.len() {
+        return Err(super::forward::shape_err(
+            "segment positions",
+            valid.len(),
+            positions.len(),
+        ));
+    }
+    if let Some(c) = context {
+        c.check(Some(geometry))?;
+    }
+    let max = rope_table.max_positions();
+    if let Some(&position) = positions.iter().find(|&&p| p >= max) {
+        return Err(ModelError::PositionOutOfRange { position, max });
+    }
+    let cv: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
+    Ok(SegmentPlan::new(cv, valid, positions, rope_table, device))
+}
+
+/// [`encode_layers_planned`] after checking `embs` (`[T, width]`) and `context` against what
+/// `plan` was made for.
+pub(crate) fn encode_checked_plan(
+    layers: &[DecoderLayer],
+    embs: Tensor<2>,
+    plan: &SegmentPlan,
+    context: Option<&Context>,
+    width: usize,
+    dtype: DType,
+) -> Result<SegmentKv> {
+    check_segment(&embs, plan.valid(), plan.positions(), width)?;
+    if !plan.fits(context) {
+        return Err(super::forward::shape_err(
+            "segment plan context",
+            "the context the plan was made for",
+            context.map_or(0, Context::len),
+        ));
+    }
+    encode_layers_planned(layers, embs, plan, context, dtype)
+}
+
 /// Runs a checked segment through the VLM decoder `layers` over an optional `context` (rows
 /// before it, keys rotated), keeping each layer's K (before rotation) and V: the encode shared
 /// by PI0 / PI0.5 and SmolVLA. The last layer's output is not needed, so its attention and MLP

@@ -5,7 +5,8 @@ use burn::tensor::{DType, Int, TensorData};
 use reflex_kernels::{dynamic_attention, linear, rope};
 
 use super::context::{
-    Context, LayerKv, SegmentKv, SegmentPlan, check_segment, encode_layers, encode_layers_planned,
+    Context, LayerKv, SegmentKv, SegmentPlan, check_segment, checked_plan, encode_checked_plan,
+    encode_layers,
 };
 use super::head::Suffix;
 use super::masks::{suffix_mask, suffix_rule};
@@ -234,8 +235,13 @@ impl PiModel {
     }
 
     fn check_context(&self, context: &Context) -> Result<()> {
+        context.check(Some(self.kv_geometry()))
+    }
+
+    /// `(layers, kv_heads, head_dim)` of the VLM's K/V.
+    fn kv_geometry(&self) -> (usize, usize, usize) {
         let (kvh, hd) = self.kv_shape();
-        context.check(Some((self.num_layers(), kvh, hd)))
+        (self.num_layers(), kvh, hd)
     }
 
     /// Runs the VLM layers over a segment whose queries attend bidirectionally to its own valid
@@ -282,21 +288,14 @@ impl PiModel {
         positions: &[usize],
         context: Option<&Context>,
     ) -> Result<SegmentPlan> {
-        if valid.len() != positions.len() {
-            return Err(shape_err("segment positions", valid.len(), positions.len()));
-        }
-        if let Some(c) = context {
-            self.check_context(c)?;
-        }
-        self.check_positions(positions)?;
-        let cv: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
-        Ok(SegmentPlan::new(
-            cv,
+        checked_plan(
             valid,
             positions,
+            context,
+            self.kv_geometry(),
             &self.rope,
             &self.device,
-        ))
+        )
     }
 
     /// [`PiModel::encode_segment`] with its mask and RoPE rows from `plan` (made for a context
@@ -310,20 +309,12 @@ impl PiModel {
         plan: &SegmentPlan,
         context: Option<&Context>,
     ) -> Result<SegmentKv> {
-        let width = self.config.arch.vlm_gemma.width;
-        check_segment(&embs, plan.valid(), plan.positions(), width)?;
-        if !plan.fits(context) {
-            return Err(shape_err(
-                "segment plan context",
-                "the context the plan was made for",
-                context.map_or(0, Context::len),
-            ));
-        }
-        encode_layers_planned(
+        encode_checked_plan(
             &self.paligemma_with_expert.paligemma.language_model.layers,
             embs,
             plan,
             context,
+            self.config.arch.vlm_gemma.width,
             self.dtype,
         )
     }

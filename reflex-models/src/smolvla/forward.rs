@@ -7,7 +7,9 @@ use reflex_kernels::{linear, rope};
 
 use super::model::SmolVlaModel;
 use crate::error::{ModelError, Result};
-use crate::pi0::context::{SegmentPlan, check_segment, encode_layers, encode_layers_planned};
+use crate::pi0::context::{
+    SegmentPlan, check_segment, checked_plan, encode_checked_plan, encode_layers,
+};
 use crate::pi0::forward::{check_finite, shape_err};
 use crate::pi0::{Context, Embedded, FrameInputs, LayerKv, PiHead, SegmentKv};
 
@@ -258,8 +260,13 @@ impl SmolVlaModel {
     }
 
     pub(crate) fn check_context(&self, context: &Context) -> Result<()> {
+        context.check(Some(self.kv_geometry()))
+    }
+
+    /// `(layers, kv_heads, head_dim)` of the VLM's K/V.
+    fn kv_geometry(&self) -> (usize, usize, usize) {
         let (kvh, hd) = self.kv_shape();
-        context.check(Some((self.num_layers(), kvh, hd)))
+        (self.num_layers(), kvh, hd)
     }
 
     /// Runs the VLM layers over a segment whose queries attend bidirectionally to its own valid
@@ -305,21 +312,14 @@ impl SmolVlaModel {
         positions: &[usize],
         context: Option<&Context>,
     ) -> Result<SegmentPlan> {
-        if valid.len() != positions.len() {
-            return Err(shape_err("segment positions", valid.len(), positions.len()));
-        }
-        if let Some(c) = context {
-            self.check_context(c)?;
-        }
-        self.check_positions(positions)?;
-        let cv: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);
-        Ok(SegmentPlan::new(
-            cv,
+        checked_plan(
             valid,
             positions,
+            context,
+            self.kv_geometry(),
             &self.rope,
             &self.device,
-        ))
+        )
     }
 
     /// [`SmolVlaModel::encode_segment`] with its mask and RoPE rows from `plan`: no uploads and
@@ -333,19 +333,12 @@ impl SmolVlaModel {
         plan: &SegmentPlan,
         context: Option<&Context>,
     ) -> Result<SegmentKv> {
-        check_segment(&embs, plan.valid(), plan.positions(), self.arch.text.width)?;
-        if !plan.fits(context) {
-            return Err(shape_err(
-                "segment plan context",
-                "the context the plan was made for",
-                context.map_or(0, Context::len),
-            ));
-        }
-        encode_layers_planned(
+        encode_checked_plan(
             &self.vlm_with_expert.vlm.text_model.layers,
             embs,
             plan,
             context,
+            self.arch.text.width,
             self.dtype,
         )
     }
