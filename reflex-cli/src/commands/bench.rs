@@ -65,14 +65,16 @@ pub struct BenchArgs {
     /// for the planner; the CPU never runs the kernel.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=16))]
     pub attn_ctas_per_sm: Option<u16>,
-    /// Run every chunk's loop and every frame encode op by op instead of replaying them as
-    /// recorded CUDA graphs (the graphs are the default on `cuda`; the CPU never records).
+    /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
+    /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
     pub no_capture: bool,
-    /// Run every frame encode (`observe`) op by op while the loop still replays as a graph:
-    /// the encode graph's A/B.
+    /// Also record every frame encode (`observe`) as a CUDA graph and replay it for later
+    /// frames of the same layout (`StreamConfig::capture_observe`). Opt-in: built and tested
+    /// bitwise on the CPU, where a replay re-runs the ops, but not yet run on a GPU. Ignored
+    /// with `--no-capture` or off `cuda`.
     #[arg(long)]
-    pub no_capture_observe: bool,
+    pub capture_observe: bool,
     /// After the measured chunks, run one more Reflex chunk (a new frame's `observe`, then
     /// `act` and the read-back) inside a CUDA profiler range, for a profiler started with
     /// `--profile-from-start off` (e.g. `ncu`); the report does not include it. Needs `cuda`.
@@ -331,7 +333,7 @@ fn go<M: StreamingModel + 'static>(
     let capture = args.device == DeviceArg::Cuda && !args.no_capture;
     let config = StreamConfig::new(args.window, 0, frame_len)
         .with_capture_loop(capture)
-        .with_capture_observe(capture && !args.no_capture_observe);
+        .with_capture_observe(capture && args.capture_observe);
     let chunk_size = model.geometry().chunk;
 
     // 1. Inference, the three strategies in lockstep on one stream (Standard is the oracle).
@@ -413,7 +415,7 @@ fn go<M: StreamingModel + 'static>(
     for (wi, &n) in args.windows.iter().enumerate() {
         let cfg = StreamConfig::new(n, 0, frame_len)
             .with_capture_loop(capture)
-            .with_capture_observe(capture && !args.no_capture_observe);
+            .with_capture_observe(capture && args.capture_observe);
         let mut lat = [Vec::new(), Vec::new()];
         let mut in_use: [Option<u64>; 2] = [None, None];
         let mut cache_bytes = 0;

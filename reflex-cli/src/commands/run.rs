@@ -60,8 +60,8 @@ pub struct RunArgs {
     /// Compute dtype (default: the stored dtype of the weights, f32 where the device lacks it).
     #[arg(long, value_enum)]
     pub dtype: Option<DtypeArg>,
-    /// Run every chunk's loop and every frame encode op by op instead of replaying them as
-    /// recorded CUDA graphs (the graphs are the default on `cuda`; the CPU never records).
+    /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
+    /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
     pub no_capture: bool,
     /// Print the summary as JSON instead of tables.
@@ -180,9 +180,7 @@ fn go<M: StreamingModel + 'static>(
     let tokens = synthetic_prompt(args.text_tokens, s.vocab);
     let frame_len = model.frame_len(s.cameras, tokens.len());
     let capture = args.device == DeviceArg::Cuda && !args.no_capture;
-    let config = StreamConfig::new(args.window, 0, frame_len)
-        .with_capture_loop(capture)
-        .with_capture_observe(capture);
+    let config = StreamConfig::new(args.window, 0, frame_len).with_capture_loop(capture);
     let geometry = model.geometry();
     let chunk_size = geometry.chunk;
     let execute = args.execute.unwrap_or(chunk_size);
