@@ -13,9 +13,9 @@
 //!   key's prefix generation).
 //!
 //! The per-layer K/V come out in the graph's own output buffers, which the next replay
-//! overwrites: a replay hands back copies (36 small copies for PI0's 18 layers, against one
-//! kernel launch per op of the encode), so nothing outside depends on when the ring's own copy
-//! (`push_frame`) runs.
+//! overwrites. `observe` copies them into the ring (`push_frame`) on the same thread, under the
+//! observe lock, so that copy is queued before any later replay: replays and the work queued
+//! before them run in stream order (what the loop's in-place input refreshes rely on too).
 
 use std::sync::{Arc, Mutex};
 use std::thread::ThreadId;
@@ -33,7 +33,6 @@ pub(super) struct EncodeKey {
     pub image_dims: [usize; 4],
     pub image_masks: Vec<bool>,
     pub token_masks: Vec<bool>,
-    pub ids_len: usize,
     pub prefix_generation: u64,
     pub thread: ThreadId,
 }
@@ -105,9 +104,9 @@ impl CapturedEncode {
         self.graph.is_hardware()
     }
 
-    /// Refreshes the inputs with this frame's pixels and ids, replays, and returns copies of
-    /// the per-layer K/V (`None`: an input buffer was shared, or the re-run failed; encode
-    /// unrecorded).
+    /// Refreshes the inputs with this frame's pixels and ids, replays, and returns the
+    /// per-layer K/V: the graph's output buffers, valid until the next replay (`None`: an input
+    /// buffer was shared, or the re-run failed; encode unrecorded).
     pub fn replay(
         &mut self,
         images: Tensor<4>,
@@ -123,20 +122,12 @@ impl CapturedEncode {
         // - Liveness: the recorded closure owns every buffer it reads besides its intermediates:
         //   the model `Arc` (weights), the segment plan (mask, RoPE rows), the prefix context
         //   and `inputs`; `self.graph` owns the outputs.
-        // - No concurrent use: replays run under the policy's observe lock; the outputs are
-        //   only read by the copies below.
-        // - Same stream: recording, refreshes, replays and the copies run on the thread in
+        // - No concurrent use: replays run under the policy's observe lock, and `observe` copies
+        //   the outputs into the ring before it releases the lock.
+        // - Same stream: recording, refreshes, replays and the ring copies run on the thread in
         //   `EncodeKey::thread`.
         #[allow(unsafe_code)]
         let out = unsafe { self.graph.replay() };
-        out.as_ref().map(|layers| {
-            layers
-                .iter()
-                .map(|l| LayerKv {
-                    k: l.k.clone().mul_scalar(1.0),
-                    v: l.v.clone().mul_scalar(1.0),
-                })
-                .collect()
-        })
+        out.clone()
     }
 }

@@ -86,6 +86,8 @@ pub(crate) fn encode_prefix<M: StreamingModel + ?Sized>(
 /// Encodes one frame over `[P; older; frame]` (`older` empty under `FrameLocal`), at the
 /// positions of that logical sequence (`reflex_cache::positions::encode_positions`). With
 /// `L = 0` and no older frame the segment has no context: exactly the model's own prefix.
+/// `inputs` passed [`StreamingModel::frame_validity`] when the frame was observed (its pixels
+/// are not read back again here).
 pub(crate) fn encode_frame<M: StreamingModel + ?Sized>(
     model: &M,
     prefix: &Prefix,

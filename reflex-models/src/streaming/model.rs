@@ -175,12 +175,6 @@ pub trait StreamingModel: Send + Sync + 'static {
     /// Wrong image shape or mask lengths, an id outside the vocabulary, NaN/Inf pixels.
     fn frame_validity(&self, frame: &FrameInputs) -> Result<Vec<bool>>;
 
-    /// The frame's token embeddings (the model's `embed_frame`).
-    ///
-    /// # Errors
-    /// As the model's `embed_frame`.
-    fn embed_frame(&self, frame: &FrameInputs) -> Result<Embedded>;
-
     /// The token ids [`StreamingModel::embed_frame_ids`] reads for `frame`, checked and
     /// uploaded (`None`: it reads none). What a recorded frame encode refreshes in place.
     ///
@@ -188,10 +182,10 @@ pub trait StreamingModel: Send + Sync + 'static {
     /// An id outside the vocabulary.
     fn frame_ids(&self, frame: &FrameInputs) -> Result<Option<Tensor<1, Int>>>;
 
-    /// [`StreamingModel::embed_frame`] from `images` (pixels already checked, as
-    /// [`StreamingModel::frame_validity`] does) and `ids` from [`StreamingModel::frame_ids`],
-    /// with the frame's masks: no uploads and no device reads, so it can be recorded. The same
-    /// ops as `embed_frame`, which runs through it.
+    /// The frame's token embeddings (the model's `embed_frame`) from `images` (pixels already
+    /// checked, as [`StreamingModel::frame_validity`] does) and `ids` from
+    /// [`StreamingModel::frame_ids`], with the frame's masks: no uploads and no device reads, so
+    /// it can be recorded. The same ops as the model's `embed_frame`, which runs through it.
     ///
     /// # Errors
     /// Masks that disagree with the images or the ids.
@@ -226,6 +220,22 @@ pub trait StreamingModel: Send + Sync + 'static {
         plan: &SegmentPlan,
         context: Option<&Context>,
     ) -> Result<SegmentKv>;
+
+    /// The frame's token embeddings: [`StreamingModel::frame_ids`], then
+    /// [`StreamingModel::embed_frame_ids`]. Its pixels are not read back: the policy checks them
+    /// once, in [`StreamingModel::frame_validity`].
+    ///
+    /// # Errors
+    /// As those two.
+    fn embed_frame(&self, frame: &FrameInputs) -> Result<Embedded> {
+        let ids = self.frame_ids(frame)?;
+        self.embed_frame_ids(
+            &frame.images,
+            &frame.image_masks,
+            ids.as_ref(),
+            &frame.token_masks,
+        )
+    }
 
     /// Embeddings of a text-only segment (the pinned instruction `P`).
     ///
@@ -393,16 +403,6 @@ impl StreamingModel for PiModel {
             .collect();
         valid.extend_from_slice(&frame.token_masks);
         Ok(valid)
-    }
-
-    fn embed_frame(&self, frame: &FrameInputs) -> Result<Embedded> {
-        PiModel::embed_frame(
-            self,
-            &frame.images,
-            &frame.image_masks,
-            &frame.tokens,
-            &frame.token_masks,
-        )
     }
 
     fn embed_text(&self, tokens: &[u32], masks: &[bool]) -> Result<Embedded> {
@@ -598,16 +598,6 @@ impl StreamingModel for SmolVlaModel {
         }
         valid.extend_from_slice(&frame.token_masks);
         Ok(valid)
-    }
-
-    fn embed_frame(&self, frame: &FrameInputs) -> Result<Embedded> {
-        SmolVlaModel::embed_frame(
-            self,
-            &frame.images,
-            &frame.image_masks,
-            &frame.tokens,
-            &frame.token_masks,
-        )
     }
 
     fn embed_text(&self, tokens: &[u32], masks: &[bool]) -> Result<Embedded> {

@@ -451,7 +451,6 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             image_dims: inputs.images.dims(),
             image_masks: inputs.image_masks.clone(),
             token_masks: inputs.token_masks.clone(),
-            ids_len: ids.as_ref().map_or(0, |i| i.dims()[0]),
             prefix_generation: generation,
             thread: std::thread::current().id(),
         };

@@ -58,10 +58,6 @@ impl StreamingModel for Counting {
     fn frame_validity(&self, frame: &FrameInputs) -> Result<Vec<bool>> {
         self.inner.frame_validity(frame)
     }
-    fn embed_frame(&self, frame: &FrameInputs) -> Result<Embedded> {
-        self.frames.fetch_add(1, Ordering::Relaxed);
-        StreamingModel::embed_frame(self.inner.as_ref(), frame)
-    }
     fn embed_text(&self, tokens: &[u32], masks: &[bool]) -> Result<Embedded> {
         StreamingModel::embed_text(self.inner.as_ref(), tokens, masks)
     }
@@ -75,7 +71,6 @@ impl StreamingModel for Counting {
         self.segments.fetch_add(1, Ordering::Relaxed);
         StreamingModel::encode_segment(self.inner.as_ref(), embs, valid, positions, context)
     }
-    // The recordable forms run the VLM too: counted with the plain ones.
     fn frame_ids(&self, frame: &FrameInputs) -> Result<Option<Tensor<1, Int>>> {
         self.inner.frame_ids(frame)
     }
