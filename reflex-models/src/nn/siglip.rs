@@ -7,9 +7,10 @@
 use burn::nn::conv::Conv2d;
 use burn::nn::{Embedding, LayerNorm, Linear};
 use burn::prelude::*;
-use reflex_kernels::{KernelError, dynamic_attention, linear};
+use reflex_kernels::{KernelError, PackedQkv, QkvWeights, dynamic_attention, linear};
 
 use super::activation::Activation;
+use super::decoder::column_view;
 use crate::loader::VarBuilder;
 
 /// Shape of a SigLIP vision tower.
@@ -90,11 +91,58 @@ pub struct SiglipAttention {
     pub v_proj: Linear,
     /// Output projection.
     pub out_proj: Linear,
+    /// Q/K/V as one `W → 3W` matmul (kernel devices with fused kernels on, packed at load);
+    /// `None` on CPU, where the three projections run as the checkpoint holds them.
+    pub packed_qkv: Option<PackedQkv>,
     /// Heads.
     pub num_heads: usize,
 }
 
 impl SiglipAttention {
+    /// Packs Q/K/V into one matmul ([`SiglipAttention::packed_qkv`]); `q_proj`/`k_proj`/`v_proj`
+    /// become column views of the packed weight, so it is held once. Unchanged when a weight is
+    /// misshaped (a placeholder after a recorded load problem: loading fails anyway).
+    pub fn into_packed(self) -> Self {
+        let w = self.out_proj.weight.dims()[1];
+        let heads = self.num_heads;
+        let Ok(packed) = PackedQkv::packed(
+            self.q_proj.clone(),
+            self.k_proj.clone(),
+            self.v_proj.clone(),
+            heads,
+            heads,
+            w / heads,
+        ) else {
+            return self;
+        };
+        let QkvWeights::Packed(l) = &packed.weights else {
+            return self;
+        };
+        Self {
+            q_proj: column_view(l, 0, w),
+            k_proj: column_view(l, w, w),
+            v_proj: column_view(l, 2 * w, w),
+            packed_qkv: Some(packed),
+            ..self
+        }
+    }
+
+    /// Loads `q_proj`, `k_proj`, `v_proj`, `out_proj` (biased) at `vb`; Q/K/V are packed on a
+    /// kernel device while fused kernels are on.
+    pub fn load(vb: &VarBuilder, width: usize, num_heads: usize) -> Self {
+        let attn = Self {
+            q_proj: vb.linear("q_proj", width, width, true),
+            k_proj: vb.linear("k_proj", width, width, true),
+            v_proj: vb.linear("v_proj", width, width, true),
+            out_proj: vb.linear("out_proj", width, width, true),
+            packed_qkv: None,
+            num_heads,
+        };
+        let pack = reflex_kernels::fused_enabled()
+            && reflex_kernels::is_kernel_device(&attn.q_proj.weight.device());
+        if pack { attn.into_packed() } else { attn }
+    }
+
     /// Bidirectional self-attention over all tokens.
     ///
     /// # Shapes
@@ -105,10 +153,17 @@ impl SiglipAttention {
     pub fn forward(&self, x: Tensor<3>) -> Result<Tensor<3>, KernelError> {
         let [b, n, w] = x.dims();
         let hd = w / self.num_heads;
-        let split = |t: Tensor<3>| t.reshape([b, n, self.num_heads, hd]);
-        let q = split(linear(&self.q_proj, x.clone()));
-        let k = split(linear(&self.k_proj, x.clone()));
-        let v = split(linear(&self.v_proj, x));
+        let (q, k, v) = match &self.packed_qkv {
+            Some(p) => p.forward::<3, 4>(x)?,
+            None => {
+                let split = |t: Tensor<3>| t.reshape([b, n, self.num_heads, hd]);
+                (
+                    split(linear(&self.q_proj, x.clone())),
+                    split(linear(&self.k_proj, x.clone())),
+                    split(linear(&self.v_proj, x)),
+                )
+            }
+        };
         let a = dynamic_attention(q, k, v, None)?.reshape([b, n, w]);
         Ok(linear(&self.out_proj, a))
     }
@@ -147,13 +202,7 @@ impl SiglipEncoderLayer {
         let mlp = vb.pp("mlp");
         Self {
             layer_norm1: vb.layer_norm("layer_norm1", w, c.layer_norm_eps),
-            self_attn: SiglipAttention {
-                q_proj: at.linear("q_proj", w, w, true),
-                k_proj: at.linear("k_proj", w, w, true),
-                v_proj: at.linear("v_proj", w, w, true),
-                out_proj: at.linear("out_proj", w, w, true),
-                num_heads: c.num_attention_heads,
-            },
+            self_attn: SiglipAttention::load(&at, w, c.num_attention_heads),
             layer_norm2: vb.layer_norm("layer_norm2", w, c.layer_norm_eps),
             mlp: SiglipMlp {
                 fc1: mlp.linear("fc1", w, c.intermediate_size, true),
@@ -227,5 +276,85 @@ impl SiglipVisionTransformer {
             x = layer.forward(x)?;
         }
         Ok(self.post_layernorm.forward(x))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{DType, TensorData};
+
+    use super::*;
+    use crate::testing::{rel_err, seeded, values};
+
+    fn tensor<const R: usize>(v: Vec<f32>, shape: [usize; R]) -> Tensor<R> {
+        Tensor::from_data(TensorData::new(v, shape), (&Device::flex(), DType::F32))
+    }
+
+    fn linear(seed: u64, d: usize) -> Linear {
+        Linear {
+            weight: burn::module::Param::from_tensor(tensor(seeded(seed, d * d), [d, d])),
+            bias: Some(burn::module::Param::from_tensor(tensor(
+                seeded(seed + 1, d),
+                [d],
+            ))),
+        }
+    }
+
+    fn attention(d: usize, heads: usize) -> SiglipAttention {
+        SiglipAttention {
+            q_proj: linear(10, d),
+            k_proj: linear(12, d),
+            v_proj: linear(14, d),
+            out_proj: linear(16, d),
+            packed_qkv: None,
+            num_heads: heads,
+        }
+    }
+
+    /// Packed, one biased matmul gives the attention of the three projections (to f32 rounding),
+    /// and the column views left in `q_proj`/`k_proj`/`v_proj` are the checkpoint's weights and
+    /// biases bit for bit.
+    #[test]
+    fn packed_qkv_attention_matches_the_separate_projections() {
+        let (b, n, d, heads) = (2, 5, 24, 3);
+        let plain = attention(d, heads);
+        let packed = attention(d, heads).into_packed();
+        assert!(packed.packed_qkv.as_ref().is_some_and(|p| p.is_packed()));
+        let x = tensor(seeded(20, b * n * d), [b, n, d]);
+        let y0 = plain.forward(x.clone()).unwrap();
+        let y1 = packed.forward(x).unwrap();
+        assert_eq!(y0.dims(), y1.dims());
+        let e = rel_err(
+            &values(y1.flatten::<1>(0, 2)),
+            &values(y0.flatten::<1>(0, 2)),
+        );
+        assert!(e < 1e-6, "rel {e}");
+        let bits = |t: Tensor<1>| values(t).iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        for (a, p) in [
+            (&plain.q_proj, &packed.q_proj),
+            (&plain.k_proj, &packed.k_proj),
+            (&plain.v_proj, &packed.v_proj),
+        ] {
+            assert_eq!(
+                bits(a.weight.val().flatten(0, 1)),
+                bits(p.weight.val().flatten(0, 1))
+            );
+            let bias = |l: &Linear| l.bias.as_ref().unwrap().val();
+            assert_eq!(bits(bias(a)), bits(bias(p)));
+        }
+    }
+
+    /// On the CPU backends the tower loads unpacked, so CPU results stay the checkpoint's
+    /// three projections.
+    #[test]
+    fn cpu_load_keeps_the_projections_separate() {
+        let session = crate::loader::LoadSession::random(
+            crate::loader::RandomWeights::new(1),
+            &Device::flex(),
+            DType::F32,
+        );
+        let a = SiglipAttention::load(&session.root(), 24, 3);
+        assert!(a.packed_qkv.is_none());
+        session.finish().unwrap();
     }
 }
