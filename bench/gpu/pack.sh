@@ -8,6 +8,9 @@
 #   sh bench/gpu/pack.sh                 # binaries from /work/target-cuda/release
 #   BIN_DIR=DIR sh bench/gpu/pack.sh     # elsewhere
 #   XZ_OPTS='-T1 --lzma2=preset=9e,dict=512MiB' sh bench/gpu/pack.sh
+#   DEST=.gpu-next sh bench/gpu/pack.sh  # a second bundle beside .gpu/ (/.gpu-next/ is git-
+#                                        # ignored): a follow-up call on the warm machine carries it
+#                                        # alone and runs run_all.sh with BUNDLE=.gpu-next/bundle.tar.xz
 #
 # Build first (see /work/shared/tools/GPU.md):
 #   CUDARC_CUDA_VERSION=13000 CARGO_TARGET_DIR=/work/target-cuda cargo build --release \
@@ -19,9 +22,10 @@ BIN_DIR=${BIN_DIR:-/work/target-cuda/release}
 BINS=${BINS:-"reflex kernel-selftest kernel-bench"}
 XZ_OPTS=${XZ_OPTS:-"-T1 --lzma2=preset=6,dict=512MiB"}
 LIMIT=$((64 * 1024 * 1024))
-dest="$root/.gpu"
+DEST=${DEST:-.gpu}
+dest="$root/$DEST"
 
-git -C "$root" check-ignore -q .gpu/bundle.tar.xz || { echo "pack.sh: .gpu/ is not git-ignored (add /.gpu/ to .gitignore)" >&2; exit 1; }
+git -C "$root" check-ignore -q "$DEST/bundle.tar.xz" || { echo "pack.sh: $DEST/ is not git-ignored (add it to .gitignore)" >&2; exit 1; }
 missing=""
 for b in $BINS; do
     [ -f "$BIN_DIR/$b" ] && [ -x "$BIN_DIR/$b" ] || missing="$missing $b"
@@ -74,13 +78,13 @@ echo "bundle: $dest/bundle.tar.xz $xz_bytes bytes ($(awk "BEGIN{printf \"%.1f Mi
 
 # Everything in .gpu travels, so say what else is there.
 others=$(find "$dest" -mindepth 1 -maxdepth 1 ! -name bundle.tar.xz ! -name bundle.txt | sed 's|.*/||' | tr '\n' ' ')
-[ -z "$others" ] || echo "note: .gpu/ also holds (and carries): $others"
+[ -z "$others" ] || echo "note: $DEST/ also holds (and carries): $others"
 gpu_bytes=$(du -sb "$dest" | cut -f1)
 whl_bytes=0
 [ -d "$root/.whl" ] && whl_bytes=$(du -sb "$root/.whl" | cut -f1)
 [ "$whl_bytes" -gt 0 ] || echo "warning: .whl/ is missing or empty: run sh bench/gpu/fetch_wheels.sh (the lerobot stage needs it)"
 total=$((gpu_bytes + whl_bytes))
-echo "carry [\".gpu\", \".whl\"]: .gpu $gpu_bytes + .whl $whl_bytes = $total bytes ($(awk "BEGIN{printf \"%.2f\", $total/1048576}") MiB; limit 64 MiB)"
+echo "carry [\"$DEST\", \".whl\"]: $DEST $gpu_bytes + .whl $whl_bytes = $total bytes ($(awk "BEGIN{printf \"%.2f\", $total/1048576}") MiB; limit 64 MiB)"
 if [ "$total" -ge "$LIMIT" ]; then
     echo "pack.sh: the carry is over 64 MiB: try XZ_OPTS='-T1 --lzma2=preset=9e,dict=512MiB', or leave a binary out (BINS=...)" >&2
     exit 2

@@ -51,6 +51,8 @@
 #                     read-back ("An error happened during execution") and reflex bench
 #                     segfaulted; the same binaries without it passed. Cause not established.
 #   BIN=/tmp/reflex-bin  STASH=.gpu-out (empty: no copy)  GPU_INDEX=0  MEM_POLL_MS=200
+#   BUNDLE=.gpu/bundle.tar.xz   the binaries to unpack into BIN (a second build: pack.sh with
+#                     DEST=.gpu-next, then BUNDLE=.gpu-next/bundle.tar.xz BIN=/tmp/reflex-bin-next)
 set -u
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 cd "$ROOT" || exit 1
@@ -58,6 +60,7 @@ START=$(date +%s)
 OUT=${OUT:-/tmp/reflex-out}
 BIN=${BIN:-/tmp/reflex-bin}
 STASH=${STASH-$ROOT/.gpu-out}
+BUNDLE=${BUNDLE:-.gpu/bundle.tar.xz}
 BUDGET_S=${BUDGET_S:-570}
 RESERVE_S=${RESERVE_S:-20}
 MIN_STEP_S=${MIN_STEP_S:-30}
@@ -169,7 +172,7 @@ gpu_info() {
     nvidia-smi > "$OUT/nvidia-smi.txt" 2>&1
 }
 unpack() {
-    local b=.gpu/bundle.tar.xz sum
+    local b=$BUNDLE sum
     if [ ! -f "$b" ]; then
         if [ -x "$BIN/reflex" ]; then log "no $b; using $BIN as it is"; else log "no $b and no $BIN/reflex: run bench/gpu/pack.sh and carry .gpu"; fi
         return 0
