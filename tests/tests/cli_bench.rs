@@ -34,7 +34,7 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         svg.as_os_str(),
         "--attn-ctas-per-sm".as_ref(),
         "3".as_ref(),
-        "--capture-observe".as_ref(),
+        "--no-capture-observe".as_ref(),
     ]);
     assert_eq!(r.exit, Exit::Ok, "{}", r.all());
     for needle in [
@@ -63,7 +63,7 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     // The planner knob is reported as set (the CPU never runs the kernel it plans).
     assert_eq!(j["attn_ctas_per_sm"], 3);
     assert_eq!(j["tensor_cores"], false);
-    // Graphs are recorded on `cuda` only: the CPU ignores --capture-observe.
+    // Graphs are recorded on `cuda` only: nothing is recorded on the CPU.
     assert_eq!(by("Reflex")["encode_replays"], 0);
     assert!(by("Reflex")["encode_graph"].is_null());
     // Two latency cases × three modes; two chunk sizes × three modes.

@@ -69,12 +69,12 @@ pub struct BenchArgs {
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
     pub no_capture: bool,
-    /// Also record every frame encode (`observe`) as a CUDA graph and replay it for later
-    /// frames of the same layout (`StreamConfig::capture_observe`). Opt-in: built and tested
-    /// bitwise on the CPU, where a replay re-runs the ops, but not yet run on a GPU. Ignored
-    /// with `--no-capture` or off `cuda`.
+    /// Run every frame encode (`observe`) op by op instead of replaying it as a recorded CUDA
+    /// graph (`StreamConfig::capture_observe`, the default on `cuda` unless `--no-capture`:
+    /// 1.39× faster observe on an H100, for ~2 GB of device memory that the recording keeps;
+    /// `bench/gpu/RESULTS.md`). The CPU never records.
     #[arg(long)]
-    pub capture_observe: bool,
+    pub no_capture_observe: bool,
     /// After the measured chunks, run one more Reflex chunk (a new frame's `observe`, then
     /// `act` and the read-back) inside a CUDA profiler range, for a profiler started with
     /// `--profile-from-start off` (e.g. `ncu`); the report does not include it. Needs `cuda`.
@@ -333,7 +333,7 @@ fn go<M: StreamingModel + 'static>(
     let capture = args.device == DeviceArg::Cuda && !args.no_capture;
     let config = StreamConfig::new(args.window, 0, frame_len)
         .with_capture_loop(capture)
-        .with_capture_observe(capture && args.capture_observe);
+        .with_capture_observe(capture && !args.no_capture_observe);
     let chunk_size = model.geometry().chunk;
 
     // 1. Inference, the three strategies in lockstep on one stream (Standard is the oracle).
@@ -415,7 +415,7 @@ fn go<M: StreamingModel + 'static>(
     for (wi, &n) in args.windows.iter().enumerate() {
         let cfg = StreamConfig::new(n, 0, frame_len)
             .with_capture_loop(capture)
-            .with_capture_observe(capture && args.capture_observe);
+            .with_capture_observe(capture && !args.no_capture_observe);
         let mut lat = [Vec::new(), Vec::new()];
         let mut in_use: [Option<u64>; 2] = [None, None];
         let mut cache_bytes = 0;
