@@ -71,6 +71,23 @@ pub(crate) fn adaptive_norm<const R: usize>(
     Tensor::<2>::from_dispatch(y).reshape(dims)
 }
 
+pub(crate) fn layer_norm<const R: usize>(
+    x: Tensor<R>,
+    gamma: Tensor<1>,
+    beta: Option<Tensor<1>>,
+    epsilon: f64,
+) -> Tensor<R> {
+    let dims = x.dims();
+    let (rows, d) = rows_cols(&dims);
+    let x: Tensor<2> = x.reshape([rows, d]);
+    let (x, g) = (x.into_dispatch(), gamma.into_dispatch());
+    let y = match beta {
+        Some(b) => <Dispatch as FusedOps>::layer_norm_bias(x, g, b.into_dispatch(), epsilon),
+        None => <Dispatch as FusedOps>::layer_norm(x, g, epsilon),
+    };
+    Tensor::<2>::from_dispatch(y).reshape(dims)
+}
+
 pub(crate) fn modulation(cond: Tensor<2>, weight: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
     let (c, w) = (cond.into_dispatch(), weight.into_dispatch());
     Tensor::from_dispatch(match bias {
@@ -85,6 +102,14 @@ pub(crate) fn glu<const R: usize>(gate: Tensor<R>, up: Tensor<R>, act: GluActiva
     let g: Tensor<2> = gate.reshape([rows, m]);
     let u: Tensor<2> = up.reshape([rows, m]);
     let y = <Dispatch as FusedOps>::glu(g.into_dispatch(), u.into_dispatch(), act);
+    Tensor::<2>::from_dispatch(y).reshape(dims)
+}
+
+pub(crate) fn activation<const R: usize>(x: Tensor<R>, act: GluActivation) -> Tensor<R> {
+    let dims = x.dims();
+    let (rows, m) = rows_cols(&dims);
+    let x: Tensor<2> = x.reshape([rows, m]);
+    let y = <Dispatch as FusedOps>::activation(x.into_dispatch(), act);
     Tensor::<2>::from_dispatch(y).reshape(dims)
 }
 

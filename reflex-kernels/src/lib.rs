@@ -24,6 +24,8 @@
 //! | [`rms_norm`] | FlashNorm: one cube per row, f32 sum of squares (plane sum + shared memory), second read from L1, Gemma `(1+w)` or Llama `w` gain | reflex-norm `RmsNorm` |
 //! | [`adaptive_norm`] | the same kernel with `(1+scale)·…+shift` rows, read in place from the modulation buffer | reflex-norm `AdaptiveRmsNorm` body |
 //! | [`fused_adaptive_norm`] | FusedAdaLN: a split-K GEMV for `cond·W+b` (f32 accumulation) + the adaptive norm reading its output, gate returned as a view | `AdaptiveRmsNorm::forward` |
+//! | [`layer_norm`], [`layer_norm_module`] | one cube per row: the f32 mean, then the variance of `x − mean` (second read from L1), then `(x − mean)·rsqrt(var + eps)·γ + β`, one rounding | `(x_f32 − mean)·…` as burn ops (f32 statistics, two passes); `layer_norm_module`: the module's own `forward` |
+//! | [`activation`] | one elementwise kernel `act(x)` in f32, one rounding (SigLIP's tanh GELU, or SiLU) | `reference::gelu_tanh` / `reference::silu` |
 //! | [`PackedQkv`] | Q/K/V weights packed at load, one GEMM ([`linear`]), Q/K/V as zero-copy head views | three `Linear`s |
 //! | [`PackedGateUp`], [`glu`] | gate/up packed, one GEMM ([`linear`]), one elementwise `act(gate)·up` kernel over the two column halves (GeGLU tanh / SwiGLU) | reflex-models' `GatedMlp` |
 //! | [`gated_residual`] | one elementwise kernel `x + y·gate`, gate one row per batch or one for all | reflex-models' `gated_residual` |
@@ -47,6 +49,8 @@
 //! | `rms_norm` `[51, 1024]` | 0.2 MB | 0.07 µs | launch-bound: one launch (~10 µs host) vs ~10 for the ops |
 //! | `rms_norm` `[816, 2048]` | 6.7 MB | 2.2 µs | a few µs; the separate ops re-read the row ~5× in f32 |
 //! | `glu` `[560, 16384]` | 55 MB | 18 µs | near the floor; the ops write four f32 intermediates |
+//! | `layer_norm` `[512, 1152]` (SigLIP) | 2.4 MB | 0.8 µs | launch-bound: one launch vs ~9 for the ops, 2 per layer × 27 |
+//! | `activation` `[512, 4304]` (SigLIP GELU) | 8.8 MB | 2.9 µs | near the floor; the ops make ~11 passes, several in f32 |
 //! | `merge_gather` 4×560 rows | 4.6 MB | 1.5 µs | one launch per layer vs per run (2 here): slice, 8 RoPE ops, 2 assigns |
 //! | `dynamic_attention` 5651 keys | 5.8 MB, 2.4 GFLOP | 3 µs (tensor cores), 36 µs (FFMA) | bf16: the mma kernel; f32: FFMA-bound, ~2-3× the FFMA floor |
 //!
@@ -74,10 +78,12 @@
 //! than the plain burn ops on the same card (99.8 vs 264.4 ms for 10 steps). Measured with
 //! `bash bench/gpu/run_all.sh kernels` (see `bench/gpu/README.md`).
 
+mod activation;
 mod attention;
 mod error;
 mod gemm;
 mod glu;
+mod layer_norm;
 mod merge;
 mod norm;
 pub mod oracle;
@@ -100,10 +106,12 @@ pub mod kernels;
 #[cfg(feature = "cuda")]
 pub mod ops;
 
+pub use activation::activation;
 pub use attention::dynamic_attention;
 pub use error::KernelError;
 pub use gemm::{GemmStrategy, linear, matmul, row_major_weight};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
+pub use layer_norm::{layer_norm, layer_norm_module};
 pub use merge::{GatherPlan, GatherRun, merge_gather};
 pub use norm::{adaptive_norm, fused_adaptive_norm, rms_norm};
 pub use packed::{GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, SeparateQkv};

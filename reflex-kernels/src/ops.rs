@@ -33,6 +33,22 @@ pub trait FusedOps: Backend {
         epsilon: f64,
     ) -> FloatTensor<Self>;
 
+    /// LayerNorm rows: `x` `[rows, D]`, `gamma` `[D]` → `[rows, D]` in `x`'s dtype; f32
+    /// statistics (the mean, then the variance of `x − mean`), one rounding at the end.
+    fn layer_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> FloatTensor<Self>;
+
+    /// [`FusedOps::layer_norm`] plus a bias `beta` `[D]` (gamma's dtype), added in f32.
+    fn layer_norm_bias(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> FloatTensor<Self>;
+
     /// The modulation GEMV `cond·W`: `cond` `[B, C]`, `weight` `[C, N]` → `[B, N]` in the
     /// weight's dtype, f32 accumulation.
     fn modulation(cond: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self>;
@@ -47,6 +63,9 @@ pub trait FusedOps: Backend {
     /// `act(gate)·up`: `[rows, M]` each → `[rows, M]`.
     fn glu(gate: FloatTensor<Self>, up: FloatTensor<Self>, act: GluActivation)
     -> FloatTensor<Self>;
+
+    /// `act(x)` in f32, cast back: `[rows, M]` → `[rows, M]`.
+    fn activation(x: FloatTensor<Self>, act: GluActivation) -> FloatTensor<Self>;
 
     /// `x + y`: `[rows, D]` each → `[rows, D]`.
     fn residual(x: FloatTensor<Self>, y: FloatTensor<Self>) -> FloatTensor<Self>;

@@ -74,6 +74,21 @@ pub fn rms_norm(x: &[f64], w: &[f64], d: usize, eps: f64, unit_offset: bool) -> 
         .collect()
 }
 
+/// LayerNorm rows `[rows, d]`: `(x − mean)/sqrt(var + eps)·gamma + beta`, the biased variance.
+pub fn layer_norm(x: &[f64], gamma: &[f64], beta: Option<&[f64]>, d: usize, eps: f64) -> Vec<f64> {
+    x.chunks(d)
+        .flat_map(|row| {
+            let mean = row.iter().sum::<f64>() / d as f64;
+            let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d as f64;
+            let r = 1.0 / (var + eps).sqrt();
+            row.iter()
+                .enumerate()
+                .map(move |(j, v)| (v - mean) * r * gamma[j] + beta.map_or(0.0, |b| b[j]))
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
 /// Adaptive norm of `x` `[b·t, d]` with `scale`, `shift` `[cb, d]` (`cb` 1 or `b`).
 pub fn adaptive_norm(
     x: &[f64],
@@ -114,22 +129,27 @@ pub fn linear(cond: &[f64], w: &[f64], bias: Option<&[f64]>, k: usize, n: usize)
         .collect()
 }
 
+/// `act(g)` of one value: tanh GELU or SiLU.
+fn act1(g: f64, act: GluActivation) -> f64 {
+    match act {
+        GluActivation::GeluTanh => {
+            0.5 * g
+                * (1.0 + ((2.0 / core::f64::consts::PI).sqrt() * (g + 0.044715 * g.powi(3))).tanh())
+        }
+        GluActivation::Silu => g / (1.0 + (-g).exp()),
+    }
+}
+
+/// `act(x)` elementwise.
+pub fn activation(x: &[f64], act: GluActivation) -> Vec<f64> {
+    x.iter().map(|&g| act1(g, act)).collect()
+}
+
 /// `act(gate)·up`.
 pub fn glu(gate: &[f64], up: &[f64], act: GluActivation) -> Vec<f64> {
     gate.iter()
         .zip(up)
-        .map(|(&g, &u)| {
-            let a = match act {
-                GluActivation::GeluTanh => {
-                    0.5 * g
-                        * (1.0
-                            + ((2.0 / core::f64::consts::PI).sqrt() * (g + 0.044715 * g.powi(3)))
-                                .tanh())
-                }
-                GluActivation::Silu => g / (1.0 + (-g).exp()),
-            };
-            a * u
-        })
+        .map(|(&g, &u)| act1(g, act) * u)
         .collect()
 }
 

@@ -16,7 +16,7 @@ use cubecl::ir::ElemType;
 
 use crate::GluActivation;
 use crate::kernels::attention::AttentionShape;
-use crate::kernels::norm::{MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, RowNorm};
+use crate::kernels::norm::{LayerNormRows, MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, RowNorm};
 use crate::kernels::{
     attention_tc, elementwise, gemm_tc, gemv, merge, pick_vector, poison, precompiled,
 };
@@ -191,6 +191,23 @@ impl FusedOps for CubeBackend {
         out
     }
 
+    fn layer_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> FloatTensor<Self> {
+        layer_norm(x, gamma, None, epsilon)
+    }
+
+    fn layer_norm_bias(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        epsilon: f64,
+    ) -> FloatTensor<Self> {
+        layer_norm(x, gamma, Some(beta), epsilon)
+    }
+
     fn modulation(cond: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
         modulation(cond, weight, None)
     }
@@ -275,10 +292,7 @@ impl FusedOps for CubeBackend {
             &[cols, gs, us, offset_elems(&gate), offset_elems(&up)],
         );
         let out = empty_like(&gate, vec![rows, cols], gate.dtype);
-        let act = match act {
-            GluActivation::GeluTanh => elementwise::ACT_GELU_TANH,
-            GluActivation::Silu => elementwise::ACT_SILU,
-        };
+        let act = act_code(act);
         let ty = elem(&gate);
         elementwise::launch_glu(
             &gate.client.clone(),
@@ -288,6 +302,24 @@ impl FusedOps for CubeBackend {
             [rows, cols, gs, us],
             vector,
             act,
+            ty,
+        );
+        out
+    }
+
+    fn activation(x: FloatTensor<Self>, act: GluActivation) -> FloatTensor<Self> {
+        let x = inner_unit(x);
+        let (rows, cols, xs) = rows_of(&x);
+        let vector = pick_vector(x.dtype.size(), &[cols, xs, offset_elems(&x)]);
+        let out = empty_like(&x, vec![rows, cols], x.dtype);
+        let ty = elem(&x);
+        elementwise::launch_activation(
+            &x.client.clone(),
+            x.binding(),
+            out.clone().binding(),
+            [rows, cols, xs],
+            vector,
+            act_code(act),
             ty,
         );
         out
@@ -391,6 +423,49 @@ impl FusedOps for CubeBackend {
         );
         (merged_k, merged_v)
     }
+}
+
+/// The kernels' comptime code of an activation.
+fn act_code(act: GluActivation) -> u32 {
+    match act {
+        GluActivation::GeluTanh => elementwise::ACT_GELU_TANH,
+        GluActivation::Silu => elementwise::ACT_SILU,
+    }
+}
+
+/// LayerNorm on cubecl tensors: `x` rows read in place when their inner stride is 1 (any row
+/// stride), `gamma`/`beta` made contiguous, one launch.
+fn layer_norm(
+    x: CubeTensor,
+    gamma: CubeTensor,
+    beta: Option<CubeTensor>,
+    epsilon: f64,
+) -> CubeTensor {
+    let x = inner_unit(x);
+    let gamma = into_contiguous(gamma);
+    let beta = beta.map(into_contiguous);
+    let (rows, d, x_stride) = rows_of(&x);
+    let mut multiples = vec![d, x_stride, offset_elems(&x), offset_elems(&gamma)];
+    multiples.extend(beta.as_ref().map(offset_elems));
+    let vector = pick_vector(x.dtype.size().max(gamma.dtype.size()), &multiples);
+    let out = empty_like(&x, vec![rows, d], x.dtype);
+    let norm = LayerNormRows {
+        rows,
+        d,
+        x_stride,
+        epsilon: epsilon as f32,
+        vector,
+    };
+    let tys = [elem(&x), elem(&gamma)];
+    norm.launch(
+        &x.client,
+        x.clone().binding(),
+        gamma.binding(),
+        beta.map(|b| b.binding()),
+        out.clone().binding(),
+        tys,
+    );
+    out
 }
 
 /// The tensor-core GEMM on cubecl tensors: operands made to fit ([`row_major_16b`]), the plan for

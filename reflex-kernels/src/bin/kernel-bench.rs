@@ -1,6 +1,6 @@
 //! Per-kernel microbenchmarks on the GPU (needs the `cuda` feature): each fused kernel against
-//! the same computation as separate burn ops (the crate's references), at Pi0's shapes, in bf16
-//! and f32.
+//! the same computation as separate burn ops (the crate's references; burn's `LayerNorm::forward`
+//! for the LayerNorm row), at Pi0's shapes, in bf16 and f32.
 //!
 //! Method: every variant is warmed up first (cubecl compiles and tunes on first use), then timed
 //! as `reps` samples of `iters` back-to-back calls between two device syncs; a sample is the
@@ -19,7 +19,7 @@ mod shared;
 use std::time::Instant;
 
 use burn::module::Param;
-use burn::nn::Linear;
+use burn::nn::{LayerNormConfig, Linear};
 use burn::prelude::*;
 use burn::tensor::DType;
 use reflex_kernels::oracle::Rng;
@@ -143,6 +143,28 @@ impl Bench {
                 || reference::rms_norm(x.clone(), w.clone(), 1e-6, true),
             );
         }
+        // SigLIP's LayerNorm: burn's module as the models ran it, and through the kernel.
+        let mut ln = LayerNormConfig::new(SIGLIP)
+            .with_epsilon(1e-6)
+            .init(&self.device.clone());
+        ln.gamma = Param::from_tensor(self.t([SIGLIP], 0.3, dtype) + 1.0);
+        ln.beta = Some(Param::from_tensor(self.t([SIGLIP], 0.5, dtype)));
+        let x = self.t([1, IMAGE_TOKENS, SIGLIP], 2.0, dtype);
+        self.pair(
+            "layer_norm",
+            format!("[1, {IMAGE_TOKENS}, {SIGLIP}] module"),
+            dtype,
+            || reflex_kernels::layer_norm_module(&ln, x.clone()).unwrap(),
+            || ln.forward(x.clone()),
+        );
+        let h = self.t([1, IMAGE_TOKENS, SIGLIP_MLP], 2.0, dtype);
+        self.pair(
+            "gelu_tanh",
+            format!("[1, {IMAGE_TOKENS}, {SIGLIP_MLP}]"),
+            dtype,
+            || reflex_kernels::activation(h.clone(), GluActivation::GeluTanh).unwrap(),
+            || reference::gelu_tanh(h.clone()),
+        );
         let x = self.t([1, DYN, EXPERT], 2.0, dtype);
         let m = self.t([1, 3 * EXPERT], 0.5, dtype);
         let (sc, sh) = (m.clone().narrow(1, 0, EXPERT), m.narrow(1, EXPERT, EXPERT));

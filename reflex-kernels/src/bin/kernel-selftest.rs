@@ -8,9 +8,9 @@
 //! path may run on TF32 tensor cores). Prints a table, writes JSON, exits non-zero on failure.
 //!
 //! Usage: `kernel-selftest [--seed N] [--json PATH] [--quick] [--only GROUP] [--dtype f32|bf16]
-//! [--device cuda|cpu]` (groups: rms_norm, adaptive, glu, residual, rope, merge, attention,
-//! packed, gemm; `--quick` drops the largest shapes; `--device cpu`, with the `cubecl-cpu` feature,
-//! runs everything on cubecl's CPU runtime through burn's cubecl backend)
+//! [--device cuda|cpu]` (groups: rms_norm, adaptive, layer_norm, glu, activation, residual, rope,
+//! merge, attention, packed, gemm; `--quick` drops the largest shapes; `--device cpu`, with the
+//! `cubecl-cpu` feature, runs everything on cubecl's CPU runtime through burn's cubecl backend)
 
 mod shared;
 
@@ -65,13 +65,36 @@ impl Suite {
         want: &[f64],
         matmul: bool,
     ) {
+        self.record_tol(
+            kernel,
+            case,
+            dtype,
+            got,
+            reference,
+            want,
+            tol(dtype, matmul),
+        );
+    }
+
+    /// [`Suite::record`] with an explicit tolerance.
+    #[allow(clippy::too_many_arguments)]
+    fn record_tol(
+        &mut self,
+        kernel: &'static str,
+        case: String,
+        dtype: DType,
+        got: &[f64],
+        reference: &[f64],
+        want: &[f64],
+        tol: f64,
+    ) {
         let c = Check {
             kernel,
             case,
             dtype,
             vs_ref: oracle::errors(got, reference),
             vs_f64: oracle::errors(got, want),
-            tol: tol(dtype, matmul),
+            tol,
         };
         println!(
             "  {:<20} {:<34} {:<5} ref {:.2e}  f64 {:.2e} (max {:.2e})  {}",
@@ -204,6 +227,100 @@ impl Suite {
                 &pick(2 * d),
                 true,
             );
+        }
+    }
+
+    /// SigLIP's LayerNorms (Pi0's `[512, 1152]`, SmolVLA's `[1024, 768]`), gamma around 1 and a
+    /// beta; a column view of a wider buffer (read in place); rows of mean 100 against a spread
+    /// of 1 (f32: the unit tests' 1.5e-4, which a one-pass variance misses); a ragged width
+    /// without beta. Every case is small, `--quick` keeps them all.
+    fn layer_norm(&mut self, dtype: DType) {
+        // (rows, d, row mean, beta, column view)
+        let cases = [
+            (IMAGE_TOKENS, SIGLIP, 0.0, true, false),
+            (SMOLVLA_PATCHES, SMOLVLA_SIGLIP, 0.0, true, false),
+            (IMAGE_TOKENS, SIGLIP, 0.0, true, true),
+            (IMAGE_TOKENS, SIGLIP, 100.0, true, false),
+            (5, 13, 0.0, false, false),
+        ];
+        for (rows, d, mean, with_beta, view) in cases {
+            let dev = self.device.clone();
+            // A view starts 8 columns into rows of d + 16: 16-byte aligned for bf16 and f32.
+            let (pad, off) = if view { (16, 8) } else { (0, 0) };
+            let (wide, wv) = normal_around(&mut self.rng, [rows, d + pad], mean, 1.0, &dev, dtype);
+            let x = wide.narrow(1, off, d);
+            let xv: Vec<f32> = wv
+                .chunks(d + pad)
+                .flat_map(|r| r[off..off + d].to_vec())
+                .collect();
+            let (g, gv) = normal_around(&mut self.rng, [d], 1.0, 0.3, &dev, dtype);
+            let (b, bv) = normal(&mut self.rng, [d], 0.5, &dev, dtype);
+            let beta = with_beta.then_some(b);
+            let got = host(reflex_kernels::layer_norm(x, g, beta, 1e-6).unwrap());
+            let r = host(reference::layer_norm(
+                f32_tensor(&xv, [rows, d], &dev),
+                f32_tensor(&gv, [d], &dev),
+                with_beta.then(|| f32_tensor(&bv, [d], &dev)),
+                1e-6,
+            ));
+            let bw = widen(&bv);
+            let want = oracle::layer_norm(
+                &widen(&xv),
+                &widen(&gv),
+                with_beta.then_some(&bw[..]),
+                d,
+                1e-6,
+            );
+            let mut case = format!("[{rows}, {d}]");
+            if view {
+                case += &format!(" view of [{rows}, {}]", d + pad);
+            }
+            if mean != 0.0 {
+                case += &format!(" mean {mean}");
+            }
+            if !with_beta {
+                case += " no beta";
+            }
+            let tol = match dtype {
+                DType::F32 if mean != 0.0 => 1.5e-4,
+                _ => tol(dtype, false),
+            };
+            self.record_tol("layer_norm", case, dtype, &got, &r, &want, tol);
+        }
+    }
+
+    /// SigLIP's MLP activation on fc1's output (Pi0's `[512, 4304]`, SmolVLA's `[1024, 3072]`),
+    /// tanh GELU and SiLU, plus a ragged column view. A few MB each: `--quick` keeps them all.
+    fn activation(&mut self, dtype: DType) {
+        let cases = [
+            (IMAGE_TOKENS, SIGLIP_MLP, false),
+            (SMOLVLA_PATCHES, SMOLVLA_SIGLIP_MLP, false),
+            (5, 13, true),
+        ];
+        for (rows, m, view) in cases {
+            for act in [GluActivation::GeluTanh, GluActivation::Silu] {
+                let dev = self.device.clone();
+                // The view is the right half of rows of 2m (odd m: vector width 1).
+                let (wide_m, off) = if view { (2 * m, m) } else { (m, 0) };
+                let (wide, wv) = normal(&mut self.rng, [rows, wide_m], 2.5, &dev, dtype);
+                let xv: Vec<f32> = wv
+                    .chunks(wide_m)
+                    .flat_map(|r| r[off..off + m].to_vec())
+                    .collect();
+                let got = host(reflex_kernels::activation(wide.narrow(1, off, m), act).unwrap());
+                let r = host(reference::activation(f32_tensor(&xv, [rows, m], &dev), act));
+                let want = oracle::activation(&widen(&xv), act);
+                let name = match act {
+                    GluActivation::GeluTanh => "activation(gelu_tanh)",
+                    GluActivation::Silu => "activation(silu)",
+                };
+                let case = if view {
+                    format!("[{rows}, {m}] view of [{rows}, {wide_m}]")
+                } else {
+                    format!("[{rows}, {m}]")
+                };
+                self.record(name, case, dtype, &got, &r, &want, false);
+            }
         }
     }
 
@@ -805,10 +922,12 @@ fn main() {
         quick,
     };
     type Group = fn(&mut Suite, DType);
-    let groups: [(&'static str, Group); 9] = [
+    let groups: [(&'static str, Group); 11] = [
         ("rms_norm", Suite::rms_norm),
         ("adaptive", Suite::adaptive),
+        ("layer_norm", Suite::layer_norm),
         ("glu", Suite::glu),
+        ("activation", Suite::activation),
         ("residual", Suite::residual),
         ("rope", Suite::rope),
         ("merge", Suite::merge),

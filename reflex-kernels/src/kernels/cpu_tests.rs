@@ -11,7 +11,7 @@ use cubecl::std::tensor::TensorHandle;
 use cubecl_cpu::CpuRuntime;
 
 use super::attention::AttentionShape;
-use super::norm::{MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, RowNorm};
+use super::norm::{LayerNormRows, MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, RowNorm};
 use super::{elementwise, gemv, merge, pick_vector};
 use crate::GluActivation;
 use crate::oracle::{self, Rng, widen};
@@ -133,6 +133,62 @@ fn row_norms_on_the_cpu_runtime() {
 }
 
 #[test]
+fn layer_norm_on_the_cpu_runtime() {
+    let c = client();
+    let mut rng = Rng::new(14);
+    // (rows, d, row mean): the last case's mean dwarfs its spread (the two-pass variance).
+    for (rows, d, mean) in [
+        (5usize, 40usize, 0.5f32),
+        (3, 13, 0.0),
+        (4, 8, -1.0),
+        (3, 64, 100.0),
+    ] {
+        let x: Vec<f32> = rng
+            .normals(rows * (d + 3), 1.5)
+            .iter()
+            .map(|v| v + mean)
+            .collect();
+        let g: Vec<f32> = rng.normals(d, 0.3).iter().map(|v| v + 1.0).collect();
+        let b = rng.normals(d, 0.5);
+        let xh = upload(&c, &x, &[rows, d + 3]);
+        let x_dense: Vec<f32> = x.chunks(d + 3).flat_map(|r| r[..d].to_vec()).collect();
+        for with_beta in [true, false] {
+            let out = poisoned(&c, &[rows, d]);
+            let norm = LayerNormRows {
+                rows,
+                d,
+                x_stride: d + 3,
+                epsilon: 1e-6,
+                vector: pick_vector(4, &[d, d + 3]),
+            };
+            norm.launch(
+                &c,
+                view(&xh, rows, d, d + 3, 0),
+                upload(&c, &g, &[d]).binding(),
+                with_beta.then(|| upload(&c, &b, &[d]).binding()),
+                out.clone().binding(),
+                [F32, F32],
+            );
+            let bw = widen(&b);
+            let want = oracle::layer_norm(
+                &widen(&x_dense),
+                &widen(&g),
+                with_beta.then_some(&bw[..]),
+                d,
+                1e-6,
+            );
+            let tol = if mean.abs() > 10.0 { 5e-5 } else { 2e-6 };
+            check(
+                &format!("layer_norm {rows}x{d} mean {mean} beta {with_beta}"),
+                &read(&c, &out),
+                &want,
+                tol,
+            );
+        }
+    }
+}
+
+#[test]
 fn gemv_on_the_cpu_runtime() {
     let c = client();
     let mut rng = Rng::new(12);
@@ -203,6 +259,28 @@ fn elementwise_on_the_cpu_runtime() {
                 &format!("glu {act:?} {rows}x{m}"),
                 &read(&c, &out),
                 &oracle::glu(&g, &u, act),
+                2e-6,
+            );
+        }
+        // The plain activation on the gate half, in place.
+        for (act, code) in [
+            (GluActivation::GeluTanh, elementwise::ACT_GELU_TANH),
+            (GluActivation::Silu, elementwise::ACT_SILU),
+        ] {
+            let out = poisoned(&c, &[rows, m]);
+            elementwise::launch_activation(
+                &c,
+                view(&bh, rows, m, 2 * m, 0),
+                out.clone().binding(),
+                [rows, m, 2 * m],
+                pick_vector(4, &[m, 2 * m]),
+                code,
+                F32,
+            );
+            check(
+                &format!("activation {act:?} {rows}x{m}"),
+                &read(&c, &out),
+                &oracle::activation(&g, act),
                 2e-6,
             );
         }

@@ -1,4 +1,5 @@
-//! Elementwise kernels over strided row views: the gated activation, the gated residual, RoPE.
+//! Elementwise kernels over strided row views: the activation, the gated activation, the gated
+//! residual, RoPE.
 //!
 //! Each reads its inputs once and writes a contiguous output once; the intermediate roundings to
 //! the activation dtype that the references perform (the activation before `·up`, `y·gate` before
@@ -26,6 +27,18 @@ fn flat_pos() -> usize {
     (CUBE_POS_Y * CUBE_COUNT_X + CUBE_POS_X) as usize * CUBE_DIM as usize + UNIT_POS as usize
 }
 
+/// `act(g)` in f32: tanh GELU or SiLU.
+#[cube]
+fn activate<N: Size>(g: Vector<f32, N>, #[comptime] act: u32) -> Vector<f32, N> {
+    if comptime!(act == ACT_GELU_TANH) {
+        let cube = g * g * g;
+        let inner = (g + cube * Vector::new(0.044715)) * Vector::new(0.797_884_6);
+        g * Vector::new(0.5) * (inner.tanh() + Vector::new(1.0))
+    } else {
+        g / (Vector::new(1.0) + (Vector::new(0.0) - g).exp())
+    }
+}
+
 #[cube(launch)]
 #[allow(clippy::too_many_arguments)]
 fn glu_kernel<E: Float, N: Size>(
@@ -46,13 +59,7 @@ fn glu_kernel<E: Float, N: Size>(
     let row = pos / cols as usize;
     let col = pos % cols as usize;
     let g = Vector::<f32, N>::cast_from(gate[row * gate_stride as usize + col]);
-    let a = if comptime!(act == ACT_GELU_TANH) {
-        let cube = g * g * g;
-        let inner = (g + cube * Vector::new(0.044715)) * Vector::new(0.797_884_6);
-        g * Vector::new(0.5) * (inner.tanh() + Vector::new(1.0))
-    } else {
-        g / (Vector::new(1.0) + (Vector::new(0.0) - g).exp())
-    };
+    let a = activate(g, act);
     // The reference casts the activation back to the activation dtype before the product.
     let a = Vector::<f32, N>::cast_from(Vector::<E, N>::cast_from(a));
     let u = Vector::<f32, N>::cast_from(up[row * up_stride as usize + col]);
@@ -86,6 +93,55 @@ pub fn launch_glu(
         cols_v as u32,
         (gate_stride / vector) as u32,
         (up_stride / vector) as u32,
+        act,
+        dtype,
+    );
+}
+
+#[cube(launch)]
+fn activation_kernel<E: Float, N: Size>(
+    x: &Tensor<Vector<E, N>>,
+    out: &mut Tensor<Vector<E, N>>,
+    total: u32,
+    cols: u32,
+    x_stride: u32,
+    #[comptime] act: u32,
+    #[define(E)] _dtype: ElemType,
+) {
+    let pos = flat_pos();
+    if pos >= total as usize {
+        terminate!();
+    }
+    let row = pos / cols as usize;
+    let col = pos % cols as usize;
+    let v = Vector::<f32, N>::cast_from(x[row * x_stride as usize + col]);
+    out[pos] = Vector::cast_from(activate(v, act));
+}
+
+/// `act(x)` over `[rows, cols]` (cols in elements), `x` rows `x_stride` elements apart, `out`
+/// contiguous; one rounding to the activation dtype, as the reference's f32 evaluation.
+pub fn launch_activation(
+    client: &Client,
+    x: TensorBinding,
+    out: TensorBinding,
+    [rows, cols, x_stride]: [usize; 3],
+    vector: usize,
+    act: u32,
+    dtype: ElemType,
+) {
+    let cols_v = cols / vector;
+    let total = rows * cols_v;
+    let u = units(client);
+    activation_kernel::launch(
+        client,
+        grid_1d(total.div_ceil(u)),
+        CubeDim::new_1d(u as u32),
+        vector,
+        x.into_tensor_arg(),
+        out.into_tensor_arg(),
+        total as u32,
+        cols_v as u32,
+        (x_stride / vector) as u32,
         act,
         dtype,
     );

@@ -5,6 +5,10 @@
 //! normalised row (their second read of the row hits L1). Modes mirror the references:
 //! Gemma `(x·r)·(1 + w)` then one cast; Llama `cast(x·r)·cast(w)` in the activation dtype;
 //! adaptive `(x·r)·(1 + scale) + shift` then one cast.
+//!
+//! LayerNorm has its own kernel ([`LayerNormRows`]): it needs two reductions, the mean and then
+//! the variance of `x − mean` (a second pass, not `E[x²] − E[x]²`, which cancels in f32 for rows
+//! whose mean is large against their spread), before the third pass writes the row.
 
 use cubecl::prelude::*;
 
@@ -141,6 +145,135 @@ impl RowNorm {
             self.d as f32,
             self.epsilon,
             self.mode,
+            topo.plane,
+            planes,
+            [e, wt],
+        );
+    }
+}
+
+/// The sum of every unit's `partial` over the cube (plane sums, then one shared slot per plane).
+/// Ends with a barrier: the optimiser may place a later call's shared memory over this one's,
+/// so no unit may write it before every unit has read this total.
+#[cube]
+fn cube_total(partial: f32, #[comptime] plane: usize, #[comptime] planes: usize) -> f32 {
+    let p = plane_total(partial, plane);
+    let mut smem = Shared::<[f32]>::new_slice(planes);
+    let unit = UNIT_POS as usize;
+    let slot = unit / plane;
+    if slot * plane == unit {
+        smem[slot] = p;
+    }
+    sync_cube();
+    let mut total = 0.0f32;
+    for i in 0..planes {
+        total += smem[i];
+    }
+    sync_cube();
+    total
+}
+
+#[cube(launch)]
+#[allow(clippy::too_many_arguments)]
+fn layer_norm_kernel<E: Float, W: Float, N: Size>(
+    x: &Tensor<Vector<E, N>>,
+    gamma: &Tensor<Vector<W, N>>,
+    beta: &Tensor<Vector<W, N>>,
+    out: &mut Tensor<Vector<E, N>>,
+    rows: u32,
+    d_vec: u32,
+    x_stride: u32,
+    d: f32,
+    eps: f32,
+    #[comptime] has_beta: bool,
+    #[comptime] plane: usize,
+    #[comptime] planes: usize,
+    #[define(E, W)] _dtypes: [ElemType; 2],
+) {
+    let row = (CUBE_POS_Y * CUBE_COUNT_X + CUBE_POS_X) as usize;
+    if row >= rows as usize {
+        terminate!();
+    }
+    let base = row * x_stride as usize;
+    let mut acc = Vector::<f32, N>::new(0.0);
+    let mut j = UNIT_POS as usize;
+    while j < d_vec as usize {
+        acc += Vector::<f32, N>::cast_from(x[base + j]);
+        j += CUBE_DIM as usize;
+    }
+    let mean = cube_total(acc.vector_sum(), plane, planes) / d;
+    // Second pass (from L1): the biased variance of the centred row.
+    let mut acc = Vector::<f32, N>::new(0.0);
+    let mut j = UNIT_POS as usize;
+    while j < d_vec as usize {
+        let c = Vector::<f32, N>::cast_from(x[base + j]) - Vector::new(mean);
+        acc += c * c;
+        j += CUBE_DIM as usize;
+    }
+    let var = cube_total(acc.vector_sum(), plane, planes) / d;
+    let r = 1.0f32 / (var + eps).sqrt();
+    let obase = row * d_vec as usize;
+    let mut j = UNIT_POS as usize;
+    while j < d_vec as usize {
+        let c = Vector::<f32, N>::cast_from(x[base + j]) - Vector::new(mean);
+        let y = c * Vector::new(r) * Vector::<f32, N>::cast_from(gamma[j]);
+        if comptime!(has_beta) {
+            out[obase + j] = Vector::cast_from(y + Vector::<f32, N>::cast_from(beta[j]));
+        } else {
+            out[obase + j] = Vector::cast_from(y);
+        }
+        j += CUBE_DIM as usize;
+    }
+}
+
+/// A LayerNorm launch: `x` rows `[rows, d]` at element stride `x_stride` (inner stride 1),
+/// `gamma` and `beta` contiguous `[d]`, `out` contiguous `[rows, d]`; one cube per row.
+#[derive(Debug, Clone)]
+pub struct LayerNormRows {
+    /// Rows.
+    pub rows: usize,
+    /// Width.
+    pub d: usize,
+    /// Element stride between rows of `x`.
+    pub x_stride: usize,
+    /// Added to the variance.
+    pub epsilon: f32,
+    /// Vector width (divides `d`, `x_stride` and the byte offsets; see [`super::pick_vector`]).
+    pub vector: usize,
+}
+
+impl LayerNormRows {
+    /// Launches the kernel; without `beta` nothing is added after the gain.
+    pub fn launch(
+        &self,
+        client: &Client,
+        x: TensorBinding,
+        gamma: TensorBinding,
+        beta: Option<TensorBinding>,
+        out: TensorBinding,
+        [e, wt]: [ElemType; 2],
+    ) {
+        let topo = Topology::of(client);
+        let d_vec = self.d / self.vector;
+        let units = topo.units_for(d_vec);
+        let planes = units.div_ceil(topo.plane);
+        let has_beta = beta.is_some();
+        let beta = beta.unwrap_or_else(|| gamma.clone());
+        layer_norm_kernel::launch(
+            client,
+            grid_1d(self.rows),
+            CubeDim::new_1d(units as u32),
+            self.vector,
+            x.into_tensor_arg(),
+            gamma.into_tensor_arg(),
+            beta.into_tensor_arg(),
+            out.into_tensor_arg(),
+            self.rows as u32,
+            d_vec as u32,
+            (self.x_stride / self.vector) as u32,
+            self.d as f32,
+            self.epsilon,
+            has_beta,
             topo.plane,
             planes,
             [e, wt],

@@ -24,15 +24,22 @@ pub fn silu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     burn::tensor::activation::silu(x.cast(DType::F32)).cast(dtype)
 }
 
+/// `act(x)`: [`gelu_tanh`] or [`silu`].
+///
+/// # Shapes
+/// - `x`: any → same, in its dtype
+pub fn activation<const D: usize>(x: Tensor<D>, act: GluActivation) -> Tensor<D> {
+    match act {
+        GluActivation::GeluTanh => gelu_tanh(x),
+        GluActivation::Silu => silu(x),
+    }
+}
+
 /// `act(gate) · up` (GeGLU with [`GluActivation::GeluTanh`], SwiGLU with
 /// [`GluActivation::Silu`]).
 ///
 /// # Shapes
 /// - `gate`, `up`: `[..., M]` → `[..., M]` in their dtype
 pub fn glu<const D: usize>(gate: Tensor<D>, up: Tensor<D>, act: GluActivation) -> Tensor<D> {
-    let g = match act {
-        GluActivation::GeluTanh => gelu_tanh(gate),
-        GluActivation::Silu => silu(gate),
-    };
-    g * up
+    activation(gate, act) * up
 }

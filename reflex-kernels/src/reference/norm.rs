@@ -1,4 +1,5 @@
-//! RMSNorm references (reflex-norm's `rms.rs`, `adaptive.rs`, `stats.rs`, op for op).
+//! RMSNorm references (reflex-norm's `rms.rs`, `adaptive.rs`, `stats.rs`, op for op) and
+//! LayerNorm with f32 statistics.
 
 use burn::prelude::*;
 use burn::tensor::DType;
@@ -33,6 +34,30 @@ pub fn rms_norm<const R: usize>(
         (normed * gain).cast(dtype)
     } else {
         normed.cast(dtype) * weight.cast(dtype).unsqueeze::<R>()
+    }
+}
+
+/// LayerNorm as PyTorch computes it on a bf16 tensor: in f32, `mean` over the last axis, the
+/// biased variance of `x − mean` (a second pass: `E[x²] − mean²` cancels in f32 when the mean
+/// is large against the spread), then `(x − mean) · 1/sqrt(var + eps) · gamma + beta`, cast to
+/// `x`'s dtype once.
+///
+/// # Shapes
+/// - `x`: `[..., D]`; `gamma`, `beta`: `[D]` → `[..., D]` in `x`'s dtype
+pub fn layer_norm<const R: usize>(
+    x: Tensor<R>,
+    gamma: Tensor<1>,
+    beta: Option<Tensor<1>>,
+    epsilon: f64,
+) -> Tensor<R> {
+    let dtype = x.dtype();
+    let x = x.cast(DType::F32);
+    let centred = x.clone() - x.mean_dim(R - 1);
+    let var = centred.clone().square().mean_dim(R - 1);
+    let y = centred * (var + epsilon).sqrt().recip() * gamma.cast(DType::F32).unsqueeze::<R>();
+    match beta {
+        Some(b) => (y + b.cast(DType::F32).unsqueeze::<R>()).cast(dtype),
+        None => y.cast(dtype),
     }
 }
 

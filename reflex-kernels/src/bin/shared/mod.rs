@@ -33,6 +33,13 @@ pub const SIGLIP_MLP: usize = 4304;
 /// Image tokens of one frame.
 pub const IMAGE_TOKENS: usize = 2 * 256;
 
+/// SmolVLA's SigLIP: width, MLP width, and the patches of one 512×512 image (patch 16).
+pub const SMOLVLA_SIGLIP: usize = 768;
+/// SmolVLA's SigLIP MLP width.
+pub const SMOLVLA_SIGLIP_MLP: usize = 3072;
+/// Patches of one SmolVLA image.
+pub const SMOLVLA_PATCHES: usize = 1024;
+
 /// Every projection GEMM of one Pi0 chunk, `(what, M, K, N)`: `[M, K] · [K, N]`. Prefill (one
 /// frame): SigLIP per layer ×27, the projector, Gemma 2B per layer ×18 (gate/up packed); the
 /// loop: the expert per layer ×18 per flow step.
@@ -85,6 +92,21 @@ pub fn normal<const R: usize>(
     dtype: DType,
 ) -> (Tensor<R>, Vec<f32>) {
     let v = round_to(&rng.normals(shape.iter().product(), scale), dtype);
+    let t = Tensor::<R>::from_data(TensorData::new(v.clone(), shape), device).cast(dtype);
+    (t, v)
+}
+
+/// [`normal`] shifted by `mean` (before the rounding to `dtype`).
+pub fn normal_around<const R: usize>(
+    rng: &mut Rng,
+    shape: [usize; R],
+    mean: f32,
+    scale: f32,
+    device: &Device,
+    dtype: DType,
+) -> (Tensor<R>, Vec<f32>) {
+    let v: Vec<f32> = rng.normals(shape.iter().product(), scale);
+    let v = round_to(&v.iter().map(|x| x + mean).collect::<Vec<_>>(), dtype);
     let t = Tensor::<R>::from_data(TensorData::new(v.clone(), shape), device).cast(dtype);
     (t, v)
 }
