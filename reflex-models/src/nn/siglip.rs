@@ -7,7 +7,9 @@
 use burn::nn::conv::Conv2d;
 use burn::nn::{Embedding, LayerNorm, Linear};
 use burn::prelude::*;
-use reflex_kernels::{KernelError, PackedQkv, QkvWeights, dynamic_attention, linear};
+use reflex_kernels::{
+    KernelError, PackedQkv, QkvWeights, activation, dynamic_attention, layer_norm_module, linear,
+};
 
 use super::activation::Activation;
 use super::decoder::column_view;
@@ -216,15 +218,15 @@ impl SiglipEncoderLayer {
     /// - `x`: `[B, N, W]` → `[B, N, W]`
     ///
     /// # Errors
-    /// See [`SiglipAttention::forward`].
+    /// See [`SiglipAttention::forward`]; `x` of another width than the layer's norms.
     pub fn forward(&self, x: Tensor<3>) -> Result<Tensor<3>, KernelError> {
-        let x = x.clone() + self.self_attn.forward(self.layer_norm1.forward(x))?;
-        let h = self.layer_norm2.forward(x.clone());
-        let h = linear(
-            &self.mlp.fc2,
-            self.mlp.activation.forward(linear(&self.mlp.fc1, h)),
-        );
-        Ok(x + h)
+        let x = x.clone()
+            + self
+                .self_attn
+                .forward(layer_norm_module(&self.layer_norm1, x)?)?;
+        let h = layer_norm_module(&self.layer_norm2, x.clone())?;
+        let h = activation(linear(&self.mlp.fc1, h), self.mlp.activation.glu())?;
+        Ok(x + linear(&self.mlp.fc2, h))
     }
 }
 
@@ -275,7 +277,7 @@ impl SiglipVisionTransformer {
         for layer in &self.layers {
             x = layer.forward(x)?;
         }
-        Ok(self.post_layernorm.forward(x))
+        layer_norm_module(&self.post_layernorm, x)
     }
 }
 
