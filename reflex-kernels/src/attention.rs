@@ -6,6 +6,22 @@ use burn::prelude::*;
 use crate::error::{check_device, check_float};
 use crate::{KernelError, reference};
 
+/// `masked` laid out the way [`dynamic_attention`]'s kernels read it, for a mask that serves many
+/// calls (the expert's loop mask: 18 layers × 10 steps). On a kernel device with fused kernels
+/// on, a contiguous copy when it is not contiguous, made once here instead of in every call (an
+/// H100 trace showed the uploaded loop mask copied 180 times per loop; likely padded rows).
+/// Elsewhere `masked` as it is.
+///
+/// # Shapes
+/// - `masked`: `[B or 1, H or 1, Tq, Tk]` → the same
+pub fn attention_mask(masked: Tensor<4, Bool>) -> Tensor<4, Bool> {
+    #[cfg(feature = "cuda")]
+    if crate::switch::fused_enabled() && crate::switch::is_kernel_device(&masked.device()) {
+        return crate::cube::contiguous_mask(masked);
+    }
+    masked
+}
+
 /// Scaled dot-product attention with grouped K/V heads and a per-query key mask, as
 /// reflex-models' `attention` (scale `hd^-0.5`, masked scores [`reference::MASK_VALUE`],
 /// softmax in f32). `masked` is burn's convention, **`true` = masked out**, as
@@ -106,13 +122,6 @@ mod tests {
                     TensorData::new(out_mask, [mask_b, 1, tq, tk]),
                     &device,
                 );
-                let out = dynamic_attention(
-                    tensor(&q, [b, tq, h, hd], &device),
-                    tensor(&k, [b, tk, kvh, hd], &device),
-                    tensor(&v, [b, tk, kvh, hd], &device),
-                    masked.then_some(&at),
-                )
-                .unwrap();
                 let want = oracle::attention(
                     &widen(&q),
                     &widen(&k),
@@ -120,8 +129,18 @@ mod tests {
                     masked.then_some(a),
                     [b, tq, tk, h, kvh, hd],
                 );
-                let (rel, _) = oracle::errors(&host(out), &want);
-                assert!(rel < 2e-6, "mask_b={mask_b} masked={masked}: rel {rel}");
+                // The mask as given and as `attention_mask` lays it out for many calls.
+                for m in [at.clone(), attention_mask(at.clone())] {
+                    let out = dynamic_attention(
+                        tensor(&q, [b, tq, h, hd], &device),
+                        tensor(&k, [b, tk, kvh, hd], &device),
+                        tensor(&v, [b, tk, kvh, hd], &device),
+                        masked.then_some(&m),
+                    )
+                    .unwrap();
+                    let (rel, _) = oracle::errors(&host(out), &want);
+                    assert!(rel < 2e-6, "mask_b={mask_b} masked={masked}: rel {rel}");
+                }
             }
         }
     }

@@ -185,6 +185,10 @@ pub(crate) fn contiguous<const R: usize>(x: Tensor<R>) -> Tensor<R> {
     Tensor::from_dispatch(<Dispatch as FusedOps>::contiguous(x.into_dispatch()))
 }
 
+pub(crate) fn contiguous_mask<const R: usize>(m: Tensor<R, Bool>) -> Tensor<R, Bool> {
+    Tensor::from_dispatch(<Dispatch as FusedOps>::contiguous_mask(m.into_dispatch()))
+}
+
 pub(crate) fn linear(x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
     let (x, w) = (x.into_dispatch(), w.into_dispatch());
     Tensor::from_dispatch(match bias {

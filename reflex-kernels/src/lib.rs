@@ -107,7 +107,7 @@ pub mod kernels;
 pub mod ops;
 
 pub use activation::activation;
-pub use attention::dynamic_attention;
+pub use attention::{attention_mask, dynamic_attention};
 pub use error::KernelError;
 pub use gemm::{GemmStrategy, linear, matmul, row_major_weight};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};

@@ -108,6 +108,10 @@ pub trait FusedOps: Backend {
     /// `x` (any rank) laid out contiguously (row-major), copied only when it is not.
     fn contiguous(x: FloatTensor<Self>) -> FloatTensor<Self>;
 
+    /// A bool mask (any rank) laid out contiguously (row-major, rows not padded), copied only
+    /// when it is not: the layout the attention kernels read in place.
+    fn contiguous_mask(mask: BoolTensor<Self>) -> BoolTensor<Self>;
+
     /// Tensor-core GEMM `x·w`: `x` `[M, K]`, `w` `[K, N]`, both bf16 or both f16, `K` and `N`
     /// multiples of 8 (the caller checks) → `[M, N]`; f32 accumulation, one rounding at the end.
     fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self>;

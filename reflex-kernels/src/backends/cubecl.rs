@@ -250,6 +250,10 @@ impl FusedOps for CubeBackend {
         into_contiguous(x)
     }
 
+    fn contiguous_mask(mask: BoolTensor<Self>) -> BoolTensor<Self> {
+        into_contiguous(mask)
+    }
+
     fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self> {
         linear(x, w, None)
     }

@@ -621,7 +621,14 @@ impl Suite {
             let (k, v) = (k.narrow(1, 0, tk), v.narrow(1, 0, tk));
             let allow = pi0_allow(n, 6);
             let mask = mask_tensor(&allow, DYN, tk, &dev);
-            let got = host(reflex_kernels::dynamic_attention(q, k, v, Some(&mask)).unwrap());
+            let got = host(
+                reflex_kernels::dynamic_attention(q.clone(), k.clone(), v.clone(), Some(&mask))
+                    .unwrap(),
+            );
+            // The same mask laid out once for many calls (what the loop's plan holds).
+            let prepared = reflex_kernels::attention_mask(mask.clone());
+            let got_prepared =
+                host(reflex_kernels::dynamic_attention(q, k, v, Some(&prepared)).unwrap());
             let qd: Vec<f32> = qv
                 .chunks((HEADS + 2) * HEAD_DIM)
                 .flat_map(|r| r[..HEADS * HEAD_DIM].to_vec())
@@ -646,6 +653,15 @@ impl Suite {
                 format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] over {tk} keys"),
                 dtype,
                 &got,
+                &r,
+                &want,
+                true,
+            );
+            self.record(
+                "dynamic_attention",
+                format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] over {tk} keys, attention_mask"),
+                dtype,
+                &got_prepared,
                 &r,
                 &want,
                 true,

@@ -179,7 +179,10 @@ impl SegmentPlan {
     ) -> Self {
         let (cos, sin) = rope_table.cos_sin(positions, device);
         Self {
-            mask: mask_tensor(&segment_mask(context_valid, valid), device),
+            mask: reflex_kernels::attention_mask(mask_tensor(
+                &segment_mask(context_valid, valid),
+                device,
+            )),
             cos,
             sin,
             context_valid: context_valid.to_vec(),

@@ -537,7 +537,10 @@ impl<'a> ConcatAttention<'a> {
     pub fn new(context: &'a Context, rule: &reflex_cache::SuffixRule, device: &Device) -> Self {
         Self {
             context,
-            mask: mask_tensor(&suffix_mask(&context.valid, rule), device),
+            mask: reflex_kernels::attention_mask(mask_tensor(
+                &suffix_mask(&context.valid, rule),
+                device,
+            )),
         }
     }
 }

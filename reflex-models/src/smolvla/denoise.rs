@@ -58,7 +58,10 @@ impl SmolVlaModel {
     /// The cross layers' mask over a context of validity `valid`: `[1, 1, chunk, Tc]`, true =
     /// masked out. Depends only on `valid`, so a loop makes it once per layout.
     pub fn cross_mask(&self, valid: &[bool]) -> Tensor<4, Bool> {
-        mask_tensor(&cross_mask(valid, self.arch.chunk_size), &self.device)
+        reflex_kernels::attention_mask(mask_tensor(
+            &cross_mask(valid, self.arch.chunk_size),
+            &self.device,
+        ))
     }
 
     /// [`SmolVlaModel::cross_kv`] with the mask made beforehand ([`SmolVlaModel::cross_mask`]

@@ -856,7 +856,11 @@ impl<M: StreamingModel> LoopPlan<M> {
         steps: usize,
     ) -> Result<Self, StreamError> {
         let head = model.head_rows();
-        let mask = mask_tensor(&expert_mask(layout, merged, model, head)?, model.device());
+        // Laid out once for the loop's 18 × steps attention calls (no per-call copy).
+        let mask = reflex_kernels::attention_mask(mask_tensor(
+            &expert_mask(layout, merged, model, head)?,
+            model.device(),
+        ));
         let first = merged.first_dynamic_position() + head;
         let (dt, times) = euler_times(steps);
         let steps = times
