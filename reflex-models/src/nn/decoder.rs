@@ -227,7 +227,7 @@ fn check_width(what: &str, x: &Tensor<2>, d: usize) -> crate::Result<()> {
 }
 
 /// Columns `start..start + len` of `l` as a linear (views of its weight and bias).
-pub(crate) fn column_view(l: &Linear, start: usize, len: usize) -> Linear {
+fn column_view(l: &Linear, start: usize, len: usize) -> Linear {
     Linear {
         weight: burn::module::Param::from_tensor(l.weight.val().narrow(1, start, len)),
         bias: l

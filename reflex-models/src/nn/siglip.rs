@@ -7,12 +7,10 @@
 use burn::nn::conv::Conv2d;
 use burn::nn::{Embedding, LayerNorm, Linear};
 use burn::prelude::*;
-use reflex_kernels::{
-    KernelError, PackedQkv, QkvWeights, activation, dynamic_attention, layer_norm_module, linear,
-};
+use reflex_kernels::{KernelError, activation, dynamic_attention, layer_norm_module, linear};
 
 use super::activation::Activation;
-use super::decoder::column_view;
+use super::decoder::AttentionProj;
 use crate::loader::VarBuilder;
 
 /// Shape of a SigLIP vision tower.
@@ -82,67 +80,22 @@ impl SiglipEmbeddings {
     }
 }
 
-/// Multi-head self-attention with biases (`out_proj` naming).
+/// Multi-head self-attention with biases (`out_proj` naming): the decoder's [`AttentionProj`]
+/// with as many K/V heads as query heads, so Q/K/V pack at load the same way (one matmul on a
+/// kernel device, the three projections on CPU).
 #[derive(Module, Debug)]
 pub struct SiglipAttention {
-    /// Query projection.
-    pub q_proj: Linear,
-    /// Key projection.
-    pub k_proj: Linear,
-    /// Value projection.
-    pub v_proj: Linear,
-    /// Output projection.
-    pub out_proj: Linear,
-    /// Q/K/V as one `W → 3W` matmul (kernel devices with fused kernels on, packed at load);
-    /// `None` on CPU, where the three projections run as the checkpoint holds them.
-    pub packed_qkv: Option<PackedQkv>,
-    /// Heads.
-    pub num_heads: usize,
+    /// `q_proj`, `k_proj`, `v_proj`, `out_proj` (as `o_proj`).
+    pub proj: AttentionProj,
 }
 
 impl SiglipAttention {
-    /// Packs Q/K/V into one matmul ([`SiglipAttention::packed_qkv`]); `q_proj`/`k_proj`/`v_proj`
-    /// become column views of the packed weight, so it is held once. Unchanged when a weight is
-    /// misshaped (a placeholder after a recorded load problem: loading fails anyway).
-    pub fn into_packed(self) -> Self {
-        let w = self.out_proj.weight.dims()[1];
-        let heads = self.num_heads;
-        let Ok(packed) = PackedQkv::packed(
-            self.q_proj.clone(),
-            self.k_proj.clone(),
-            self.v_proj.clone(),
-            heads,
-            heads,
-            w / heads,
-        ) else {
-            return self;
-        };
-        let QkvWeights::Packed(l) = &packed.weights else {
-            return self;
-        };
-        Self {
-            q_proj: column_view(l, 0, w),
-            k_proj: column_view(l, w, w),
-            v_proj: column_view(l, 2 * w, w),
-            packed_qkv: Some(packed),
-            ..self
-        }
-    }
-
-    /// Loads `q_proj`, `k_proj`, `v_proj`, `out_proj` (biased) at `vb`; Q/K/V are packed on a
-    /// kernel device while fused kernels are on.
+    /// Loads `q_proj`, `k_proj`, `v_proj`, `out_proj` (biased) at `vb`.
     pub fn load(vb: &VarBuilder, width: usize, num_heads: usize) -> Self {
-        let attn = Self {
-            q_proj: vb.linear("q_proj", width, width, true),
-            k_proj: vb.linear("k_proj", width, width, true),
-            v_proj: vb.linear("v_proj", width, width, true),
-            out_proj: vb.linear("out_proj", width, width, true),
-            packed_qkv: None,
-            num_heads,
-        };
-        let pack = reflex_kernels::fused_enabled()
-            && reflex_kernels::is_kernel_device(&attn.q_proj.weight.device());
-        if pack { attn.into_packed() } else { attn }
+        let hd = width / num_heads;
+        Self {
+            proj: AttentionProj::load(vb, width, width, num_heads, num_heads, hd, true, "out_proj"),
+        }
     }
 
     /// Bidirectional self-attention over all tokens.
@@ -153,21 +106,8 @@ impl SiglipAttention {
     /// # Errors
     /// What [`dynamic_attention`] rejects (not reachable: q, k, v share one shape).
     pub fn forward(&self, x: Tensor<3>) -> Result<Tensor<3>, KernelError> {
-        let [b, n, w] = x.dims();
-        let hd = w / self.num_heads;
-        let (q, k, v) = match &self.packed_qkv {
-            Some(p) => p.forward::<3, 4>(x)?,
-            None => {
-                let split = |t: Tensor<3>| t.reshape([b, n, self.num_heads, hd]);
-                (
-                    split(linear(&self.q_proj, x.clone())),
-                    split(linear(&self.k_proj, x.clone())),
-                    split(linear(&self.v_proj, x)),
-                )
-            }
-        };
-        let a = dynamic_attention(q, k, v, None)?.reshape([b, n, w]);
-        Ok(linear(&self.out_proj, a))
+        let (q, k, v) = self.proj.qkv::<3, 4>(x);
+        Ok(self.proj.out::<4, 3>(dynamic_attention(q, k, v, None)?))
     }
 }
 
@@ -304,12 +244,16 @@ mod tests {
 
     fn attention(d: usize, heads: usize) -> SiglipAttention {
         SiglipAttention {
-            q_proj: linear(10, d),
-            k_proj: linear(12, d),
-            v_proj: linear(14, d),
-            out_proj: linear(16, d),
-            packed_qkv: None,
-            num_heads: heads,
+            proj: AttentionProj {
+                q_proj: linear(10, d),
+                k_proj: linear(12, d),
+                v_proj: linear(14, d),
+                o_proj: linear(16, d),
+                packed_qkv: None,
+                num_heads: heads,
+                num_kv_heads: heads,
+                head_dim: d / heads,
+            },
         }
     }
 
@@ -320,8 +264,16 @@ mod tests {
     fn packed_qkv_attention_matches_the_separate_projections() {
         let (b, n, d, heads) = (2, 5, 24, 3);
         let plain = attention(d, heads);
-        let packed = attention(d, heads).into_packed();
-        assert!(packed.packed_qkv.as_ref().is_some_and(|p| p.is_packed()));
+        let packed = SiglipAttention {
+            proj: attention(d, heads).proj.into_packed(),
+        };
+        assert!(
+            packed
+                .proj
+                .packed_qkv
+                .as_ref()
+                .is_some_and(|p| p.is_packed())
+        );
         let x = tensor(seeded(20, b * n * d), [b, n, d]);
         let y0 = plain.forward(x.clone()).unwrap();
         let y1 = packed.forward(x).unwrap();
@@ -333,9 +285,9 @@ mod tests {
         assert!(e < 1e-6, "rel {e}");
         let bits = |t: Tensor<1>| values(t).iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         for (a, p) in [
-            (&plain.q_proj, &packed.q_proj),
-            (&plain.k_proj, &packed.k_proj),
-            (&plain.v_proj, &packed.v_proj),
+            (&plain.proj.q_proj, &packed.proj.q_proj),
+            (&plain.proj.k_proj, &packed.proj.k_proj),
+            (&plain.proj.v_proj, &packed.proj.v_proj),
         ] {
             assert_eq!(
                 bits(a.weight.val().flatten(0, 1)),
@@ -356,7 +308,7 @@ mod tests {
             DType::F32,
         );
         let a = SiglipAttention::load(&session.root(), 24, 3);
-        assert!(a.packed_qkv.is_none());
+        assert!(a.proj.packed_qkv.is_none());
         session.finish().unwrap();
     }
 }
