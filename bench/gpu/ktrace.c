@@ -109,6 +109,18 @@ static void CUPTIAPI on_driver_call(void *user, CUpti_CallbackDomain domain, CUp
     const CUpti_CallbackData *cb = (const CUpti_CallbackData *)data;
     uint64_t now = 0;
     cuptiGetTimestamp(&now);
+    if ((id == CUPTI_DRIVER_TRACE_CBID_cuLaunchKernel || id == CUPTI_DRIVER_TRACE_CBID_cuLaunchKernel_ptsz) &&
+        cb->callbackSite == CUPTI_API_ENTER) {
+        /* This tracer holds CUPTI's one subscriber slot, so reflex-kernels' stream probe (which
+         * finds cubecl's stream for cuBLASLt the same way) cannot subscribe: hand it the stream of
+         * its probe launch through the environment (src/cublas/stream.rs reads it). */
+        if (cb->symbolName && strcmp(cb->symbolName, "reflex_stream_probe") == 0) {
+            char v[32];
+            snprintf(v, sizeof v, "%p", (void *)((const cuLaunchKernel_params *)cb->functionParams)->hStream);
+            setenv("REFLEX_PROBED_CUDA_STREAM", v, 1);
+        }
+        return;
+    }
     if (id == CUPTI_DRIVER_TRACE_CBID_cuProfilerStart && cb->callbackSite == CUPTI_API_EXIT) {
         range_start = now;
     } else if (id == CUPTI_DRIVER_TRACE_CBID_cuProfilerStop && cb->callbackSite == CUPTI_API_ENTER) {
@@ -148,6 +160,8 @@ int InitializeInjection(void) {
     if ((r = cuptiSubscribe(&sub, on_driver_call, NULL)) == CUPTI_SUCCESS) {
         cuptiEnableCallback(1, sub, CUPTI_CB_DOMAIN_DRIVER_API, CUPTI_DRIVER_TRACE_CBID_cuProfilerStart);
         cuptiEnableCallback(1, sub, CUPTI_CB_DOMAIN_DRIVER_API, CUPTI_DRIVER_TRACE_CBID_cuProfilerStop);
+        cuptiEnableCallback(1, sub, CUPTI_CB_DOMAIN_DRIVER_API, CUPTI_DRIVER_TRACE_CBID_cuLaunchKernel);
+        cuptiEnableCallback(1, sub, CUPTI_CB_DOMAIN_DRIVER_API, CUPTI_DRIVER_TRACE_CBID_cuLaunchKernel_ptsz);
     } else {
         die("cuptiSubscribe", r);
     }

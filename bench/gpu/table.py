@@ -345,7 +345,9 @@ def build(files, status):
             w = rep.get("window")
             if run == "pi0" and w == 1:  # the pi0 run made at N=1: it is then the N=1 workload
                 wid = "pi0_n1"
-            table[wid].extend(reflex_rows(run, rep, mem))
+            # which library ran the projections (builds before cuBLASLt carry no `gemm`)
+            gemm = f"GEMM: {rep['gemm']}" if rep.get("gemm") else ""
+            table[wid].extend(reflex_rows(run, rep, mem, gemm))
         else:
             if run in ("pi0_n1", "pi0_f32", "pi0_nocapture") and step not in status and fname not in files:
                 continue  # optional runs

@@ -189,11 +189,16 @@ pub(crate) fn contiguous_mask<const R: usize>(m: Tensor<R, Bool>) -> Tensor<R, B
     Tensor::from_dispatch(<Dispatch as FusedOps>::contiguous_mask(m.into_dispatch()))
 }
 
-pub(crate) fn linear(x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
+pub(crate) fn linear(
+    x: Tensor<2>,
+    w: Tensor<2>,
+    bias: Option<Tensor<1>>,
+    cublas: bool,
+) -> Tensor<2> {
     let (x, w) = (x.into_dispatch(), w.into_dispatch());
     Tensor::from_dispatch(match bias {
-        Some(b) => <Dispatch as FusedOps>::linear_bias(x, w, b.into_dispatch()),
-        None => <Dispatch as FusedOps>::linear(x, w),
+        Some(b) => <Dispatch as FusedOps>::linear_bias(x, w, b.into_dispatch(), cublas),
+        None => <Dispatch as FusedOps>::linear(x, w, cublas),
     })
 }
 

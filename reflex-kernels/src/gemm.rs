@@ -20,6 +20,9 @@ pub enum GemmStrategy {
     /// This crate's tensor-core GEMM (bf16/f16 with `K` and `N` multiples of 8; burn's
     /// autotuned matmul otherwise).
     TensorCore,
+    /// cuBLASLt on cubecl's stream (the tensor-core GEMM where it does not load, see
+    /// [`crate::cublaslt_status`]).
+    CublasLt,
     /// burn's autotuned matmul (what `Tensor::matmul` runs in a `cuda` build).
     Autotuned,
     /// cubek's default strategy on every shape (what burn runs without its `autotune` feature).
@@ -63,7 +66,10 @@ pub fn matmul(
     if crate::switch::use_kernel(&x) {
         return Ok(match strategy {
             GemmStrategy::TensorCore if tensor_core_fits(&x, &w, None) => {
-                crate::cube::linear(x, w, None)
+                crate::cube::linear(x, w, None, false)
+            }
+            GemmStrategy::CublasLt if tensor_core_fits(&x, &w, None) => {
+                crate::cube::linear(x, w, None, true)
             }
             GemmStrategy::Default => crate::cube::matmul(x, w, false),
             _ => crate::cube::matmul(x, w, true),
@@ -94,7 +100,8 @@ pub fn linear<const R: usize>(lin: &Linear, x: Tensor<R>) -> Tensor<R> {
             let k = dims[R - 1];
             let rows = dims[..R - 1].iter().product::<usize>();
             let n = w.dims()[1];
-            let y = crate::cube::linear(x.reshape([rows, k]), w, bias);
+            let cublas = crate::switch::cublaslt_enabled();
+            let y = crate::cube::linear(x.reshape([rows, k]), w, bias, cublas);
             let mut out = dims;
             out[R - 1] = n;
             return y.reshape(out);

@@ -80,6 +80,7 @@
 
 mod activation;
 mod attention;
+mod cublas;
 mod error;
 mod gemm;
 mod glu;
@@ -108,6 +109,7 @@ pub mod ops;
 
 pub use activation::activation;
 pub use attention::{attention_mask, dynamic_attention};
+pub use cublas::{CublasReason, CublasStatus, cublaslt_status};
 pub use error::KernelError;
 pub use gemm::{GemmStrategy, linear, matmul, row_major_weight};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
@@ -119,6 +121,6 @@ pub use profiler::{ProfilerRange, profiler_range};
 pub use residual::gated_residual;
 pub use rope::rope;
 pub use switch::{
-    attention_ctas_per_sm, fused_enabled, is_kernel_device, poison_outputs,
-    set_attention_ctas_per_sm, set_fused, set_tensor_cores, tensor_cores_enabled,
+    attention_ctas_per_sm, cublaslt_enabled, fused_enabled, is_kernel_device, poison_outputs,
+    set_attention_ctas_per_sm, set_cublaslt, set_fused, set_tensor_cores, tensor_cores_enabled,
 };

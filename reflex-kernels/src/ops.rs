@@ -114,13 +114,15 @@ pub trait FusedOps: Backend {
 
     /// Tensor-core GEMM `x·w`: `x` `[M, K]`, `w` `[K, N]`, both bf16 or both f16, `K` and `N`
     /// multiples of 8 (the caller checks) → `[M, N]`; f32 accumulation, one rounding at the end.
-    fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self>;
+    /// `cublas`: cuBLASLt on cubecl's stream where it loads (the crate's GEMM otherwise).
+    fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>, cublas: bool) -> FloatTensor<Self>;
 
     /// [`FusedOps::linear`] plus a bias `[N]` (same dtype), added before the rounding.
     fn linear_bias(
         x: FloatTensor<Self>,
         w: FloatTensor<Self>,
         bias: FloatTensor<Self>,
+        cublas: bool,
     ) -> FloatTensor<Self>;
 
     /// Attention over every key: `q` `[B, Tq, H, hd]`, `k`/`v` `[B, Tk, KV, hd]`, scale

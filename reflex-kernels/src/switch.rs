@@ -9,6 +9,7 @@ use burn::tensor::DType;
 static FUSED: AtomicBool = AtomicBool::new(true);
 static POISON: AtomicBool = AtomicBool::new(false);
 static TENSOR_CORES: AtomicBool = AtomicBool::new(true);
+static CUBLASLT: AtomicBool = AtomicBool::new(true);
 static ATTN_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_CTAS_PER_SM);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
@@ -35,6 +36,19 @@ pub fn set_tensor_cores(enabled: bool) {
 /// Whether the tensor-core kernels may run (see [`set_tensor_cores`]).
 pub fn tensor_cores_enabled() -> bool {
     TENSOR_CORES.load(Ordering::Relaxed)
+}
+
+/// Whether [`crate::linear`] may run cuBLASLt on CUDA (on by default; only with the tensor-core
+/// kernels on, see [`set_tensor_cores`]). On, a bf16/f16 projection runs cuBLASLt on cubecl's
+/// stream when the library and CUPTI load, and this crate's tensor-core GEMM otherwise
+/// ([`crate::cublaslt_status`] says which and why). Off, always the tensor-core GEMM: the A/B.
+pub fn set_cublaslt(enabled: bool) {
+    CUBLASLT.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether cuBLASLt may run (see [`set_cublaslt`]).
+pub fn cublaslt_enabled() -> bool {
+    CUBLASLT.load(Ordering::Relaxed)
 }
 
 /// Sets how many tensor-core attention CTAs the split planner counts as resident per

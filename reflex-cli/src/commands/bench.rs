@@ -60,6 +60,10 @@ pub struct BenchArgs {
     /// runs them).
     #[arg(long)]
     pub no_tensor_cores: bool,
+    /// Run every bf16/f16 projection on reflex-kernels' tensor-core GEMM instead of cuBLASLt
+    /// (cuBLASLt is the default where libcublasLt and CUPTI load): the GEMM A/B.
+    #[arg(long)]
+    pub no_cublaslt: bool,
     /// Resident tensor-core attention CTAs per multiprocessor that the attention's key-split
     /// planner fills one wave of (default: what the kernel's registers allow, 2). An A/B knob
     /// for the planner; the CPU never runs the kernel.
@@ -240,6 +244,9 @@ pub struct BenchReport {
     /// Whether reflex-kernels' tensor-core kernels could run: on `cuda` with fused kernels and
     /// without `--no-tensor-cores` (they also need bf16/f16).
     pub tensor_cores: bool,
+    /// Which library ran the projections: `cublaslt`, or `tensor-core` with the reason
+    /// cuBLASLt did not run (`off` when switched off, `untried` when no projection asked).
+    pub gemm: String,
     /// The attention planner's resident CTAs per multiprocessor (`--attn-ctas-per-sm`).
     pub attn_ctas_per_sm: usize,
 }
@@ -283,6 +290,7 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     // Before loading: fused weights are packed at load.
     reflex_kernels::set_fused(!args.unfused);
     reflex_kernels::set_tensor_cores(!args.no_tensor_cores);
+    reflex_kernels::set_cublaslt(!args.no_cublaslt);
     if let Some(n) = args.attn_ctas_per_sm {
         reflex_kernels::set_attention_ctas_per_sm(n.into());
     }
@@ -478,8 +486,19 @@ fn go<M: StreamingModel + 'static>(
         hz: args.hz,
         sim_seconds: args.sim_seconds,
         tensor_cores: args.device == DeviceArg::Cuda && !args.unfused && !args.no_tensor_cores,
+        gemm: gemm_library(),
         attn_ctas_per_sm: reflex_kernels::attention_ctas_per_sm(),
     })
+}
+
+/// What ran the projections (see [`BenchReport::gemm`]).
+fn gemm_library() -> String {
+    match reflex_kernels::cublaslt_status() {
+        reflex_kernels::CublasStatus::Active => "cublaslt".into(),
+        reflex_kernels::CublasStatus::Off => "tensor-core (cuBLASLt off)".into(),
+        reflex_kernels::CublasStatus::Untried => "untried".into(),
+        reflex_kernels::CublasStatus::Failed(why) => format!("tensor-core (cuBLASLt: {why})"),
+    }
 }
 
 /// A latency case resampling the measured `samples_ms`.

@@ -15,6 +15,7 @@ use burn_cubecl::tensor::CubeTensor;
 use cubecl::ir::ElemType;
 
 use crate::GluActivation;
+use crate::cublas::layout::LtProblem;
 use crate::kernels::attention::AttentionShape;
 use crate::kernels::norm::{LayerNormRows, MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, RowNorm};
 use crate::kernels::{
@@ -254,16 +255,17 @@ impl FusedOps for CubeBackend {
         into_contiguous(mask)
     }
 
-    fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>) -> FloatTensor<Self> {
-        linear(x, w, None)
+    fn linear(x: FloatTensor<Self>, w: FloatTensor<Self>, cublas: bool) -> FloatTensor<Self> {
+        linear(x, w, None, cublas)
     }
 
     fn linear_bias(
         x: FloatTensor<Self>,
         w: FloatTensor<Self>,
         bias: FloatTensor<Self>,
+        cublas: bool,
     ) -> FloatTensor<Self> {
-        linear(x, w, Some(bias))
+        linear(x, w, Some(bias), cublas)
     }
 
     fn attention(
@@ -472,9 +474,10 @@ fn layer_norm(
     out
 }
 
-/// The tensor-core GEMM on cubecl tensors: operands made to fit ([`row_major_16b`]), the plan for
-/// the device, an f32 workspace when K is split, the launch.
-fn linear(x: CubeTensor, w: CubeTensor, bias: Option<CubeTensor>) -> CubeTensor {
+/// The projection GEMM on cubecl tensors: operands made to fit ([`row_major_16b`]), then
+/// cuBLASLt when `cublas` and it runs, else the tensor-core GEMM (the plan for the device, an
+/// f32 workspace when K is split, the launch).
+fn linear(x: CubeTensor, w: CubeTensor, bias: Option<CubeTensor>, cublas: bool) -> CubeTensor {
     let x = row_major_16b(x);
     let w = row_major_16b(w);
     let bias = bias.map(into_contiguous);
@@ -486,6 +489,10 @@ fn linear(x: CubeTensor, w: CubeTensor, bias: Option<CubeTensor>) -> CubeTensor 
     let plan = TcGemmPlan::new([m, n, k], lda, ldb, bias.is_some(), f16, sms)
         .expect("linear: K and N are multiples of 8 and the layouts were made to fit");
     let out = empty_like(&x, vec![m, n], x.dtype);
+    let lt = LtProblem::row_major([m, n, k], lda, ldb, bias.is_some(), f16);
+    if cublas && crate::cublas::try_gemm(&x, &w, bias.as_ref(), &out, &lt) {
+        return out;
+    }
     let workspace = (plan.splits > 1).then(|| workspace(&x, plan.splits * m * n));
     gemm_tc::launch_tc_gemm(
         &client,

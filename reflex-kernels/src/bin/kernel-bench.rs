@@ -102,8 +102,8 @@ impl Bench {
         )
     }
 
-    /// Every projection shape of one Pi0 chunk (`GEMM_SHAPES`): the tensor-core GEMM (what the
-    /// models run), burn's autotuned matmul (what they ran before) and cubek's default
+    /// Every projection shape of one Pi0 chunk (`GEMM_SHAPES`): the tensor-core GEMM, cuBLASLt
+    /// (what the models run where it loads), burn's autotuned matmul (what they ran before) and cubek's default
     /// strategy (burn untuned).
     fn gemm(&mut self, dtype: DType) {
         for &(what, m, k, n) in GEMM_SHAPES {
@@ -111,22 +111,29 @@ impl Bench {
             let w = self.t([k, n], 0.03, dtype);
             let run = |s| reflex_kernels::matmul(x.clone(), w.clone(), s).unwrap();
             let tc = self.time(|| run(GemmStrategy::TensorCore));
+            let lt = self.time(|| run(GemmStrategy::CublasLt));
             let tuned = self.time(|| run(GemmStrategy::Autotuned));
             let default = self.time(|| run(GemmStrategy::Default));
             let shape = format!("{what} {m}×{k}·{k}×{n}");
             let tflops = |us: f64| 2.0 * (m * k * n) as f64 / us / 1e6;
             println!(
-                "  {:<18} {shape:<30} {:<5} tensor-core {tc:>8.1} µs ({:.1} TFLOP/s)   autotuned {tuned:>8.1} µs ({:.1})   default {default:>8.1} µs",
+                "  {:<18} {shape:<30} {:<5} tensor-core {tc:>8.1} µs ({:.1} TFLOP/s)   cuBLASLt {lt:>8.1} µs ({:.1})   autotuned {tuned:>8.1} µs ({:.1})   default {default:>8.1} µs",
                 "gemm",
                 dtype_name(dtype),
                 tflops(tc),
+                tflops(lt),
                 tflops(tuned),
             );
             self.rows
                 .push(("gemm".into(), shape.clone(), dtype, tuned, default));
             // f32 falls back to the autotuned matmul: no tensor-core row.
             if dtype != DType::F32 {
-                self.rows.push(("gemm_tc".into(), shape, dtype, tc, tuned));
+                self.rows
+                    .push(("gemm_tc".into(), shape.clone(), dtype, tc, tuned));
+                // cuBLASLt against the tensor-core GEMM (the tensor-core GEMM again where
+                // cuBLASLt did not load: the status line at the end says which).
+                self.rows
+                    .push(("gemm_cublaslt".into(), shape, dtype, lt, tc));
             }
         }
     }
@@ -411,6 +418,7 @@ fn main() {
         ));
     }
     println!("\n{table}");
+    println!("cuBLASLt: {:?}", reflex_kernels::cublaslt_status());
     if let Some(p) = md {
         std::fs::write(p, &table).expect("write md");
     }

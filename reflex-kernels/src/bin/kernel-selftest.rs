@@ -753,85 +753,91 @@ impl Suite {
             dtypes.push(DType::F16);
         }
         let dev = self.device.clone();
-        for dt in dtypes {
-            for &(m, k, n, with_bias) in &cases {
-                // f16 shares the bf16 code but its mma and conversions: the small cases suffice.
-                if dt == DType::F16 && m * k * n >= 1 << 27 {
-                    continue;
-                }
-                let (x, xv) = normal(&mut self.rng, [m, k], 1.0, &dev, dt);
-                let (w, wv) = normal(&mut self.rng, [k, n], 0.03, &dev, dt);
-                let (b, bv) = normal(&mut self.rng, [n], 0.5, &dev, dt);
-                let lin = Linear {
-                    weight: Param::from_tensor(w),
-                    bias: with_bias.then(|| Param::from_tensor(b)),
-                };
-                let bias_f64 = with_bias.then(|| widen(&bv));
-                let want = oracle::linear(&widen(&xv), &widen(&wv), bias_f64.as_deref(), k, n);
-                let r = {
-                    let y = f32_tensor(&xv, [m, k], &dev).matmul(f32_tensor(&wv, [k, n], &dev));
-                    host(if with_bias {
-                        y + f32_tensor(&bv, [n], &dev).unsqueeze::<2>()
-                    } else {
-                        y
-                    })
-                };
-                let got = host(reflex_kernels::linear(&lin, x.clone()));
-                let case = format!(
-                    "[{m}, {k}]·[{k}, {n}]{}",
-                    if with_bias { " + b" } else { "" }
-                );
-                self.record("linear", case, dt, &got, &r, &want, true);
-                if m == 130 {
-                    // The same rows as [2, 65, K]; and the weight as a column view of a wider one.
-                    let got3 = host(reflex_kernels::linear(&lin, x.clone().reshape([2, 65, k])));
-                    self.record(
-                        "linear",
-                        format!("[2, 65, {k}]·[{k}, {n}]"),
-                        dt,
-                        &got3,
-                        &r,
-                        &want,
-                        true,
-                    );
-                    let wide = Tensor::cat(vec![lin.weight.val(), lin.weight.val()], 1);
-                    let view = Linear {
-                        weight: Param::from_tensor(wide.narrow(1, n, n)),
-                        bias: lin.bias.clone(),
+        // Both GEMMs `linear` may run: cuBLASLt (where it loads) and the tensor-core kernel.
+        for cublas in [true, false] {
+            reflex_kernels::set_cublaslt(cublas);
+            for &dt in &dtypes {
+                for &(m, k, n, with_bias) in &cases {
+                    // f16 shares the bf16 code but its mma and conversions: the small cases suffice.
+                    if dt == DType::F16 && m * k * n >= 1 << 27 {
+                        continue;
+                    }
+                    let (x, xv) = normal(&mut self.rng, [m, k], 1.0, &dev, dt);
+                    let (w, wv) = normal(&mut self.rng, [k, n], 0.03, &dev, dt);
+                    let (b, bv) = normal(&mut self.rng, [n], 0.5, &dev, dt);
+                    let lin = Linear {
+                        weight: Param::from_tensor(w),
+                        bias: with_bias.then(|| Param::from_tensor(b)),
                     };
-                    let gotv = host(reflex_kernels::linear(&view, x.clone()));
-                    self.record(
-                        "linear",
-                        format!("[{m}, {k}]·view[{k}, {n}]"),
-                        dt,
-                        &gotv,
-                        &r,
-                        &want,
-                        true,
-                    );
-                    // A checkpoint's layout: the [N, K] matrix transposed as a strided view.
-                    let wt: Vec<f32> = (0..k * n).map(|i| wv[(i % k) * n + i / k]).collect();
-                    let transposed = Linear {
-                        weight: Param::from_tensor(
-                            f32_tensor(&wt, [n, k], &dev).cast(dt).swap_dims(0, 1),
-                        ),
-                        bias: lin.bias.clone(),
+                    let bias_f64 = with_bias.then(|| widen(&bv));
+                    let want = oracle::linear(&widen(&xv), &widen(&wv), bias_f64.as_deref(), k, n);
+                    let r = {
+                        let y = f32_tensor(&xv, [m, k], &dev).matmul(f32_tensor(&wv, [k, n], &dev));
+                        host(if with_bias {
+                            y + f32_tensor(&bv, [n], &dev).unsqueeze::<2>()
+                        } else {
+                            y
+                        })
                     };
-                    let gott = host(reflex_kernels::linear(&transposed, x.clone()));
-                    self.record(
-                        "linear",
-                        format!("[{m}, {k}]·[{n}, {k}]ᵀ"),
-                        dt,
-                        &gott,
-                        &r,
-                        &want,
-                        true,
+                    let got = host(reflex_kernels::linear(&lin, x.clone()));
+                    let group = gemm_group(cublas);
+                    let case = format!(
+                        "[{m}, {k}]·[{k}, {n}]{}",
+                        if with_bias { " + b" } else { "" }
                     );
+                    self.record(group, case, dt, &got, &r, &want, true);
+                    if m == 130 {
+                        // The same rows as [2, 65, K]; and the weight as a column view of a wider one.
+                        let got3 =
+                            host(reflex_kernels::linear(&lin, x.clone().reshape([2, 65, k])));
+                        self.record(
+                            group,
+                            format!("[2, 65, {k}]·[{k}, {n}]"),
+                            dt,
+                            &got3,
+                            &r,
+                            &want,
+                            true,
+                        );
+                        let wide = Tensor::cat(vec![lin.weight.val(), lin.weight.val()], 1);
+                        let view = Linear {
+                            weight: Param::from_tensor(wide.narrow(1, n, n)),
+                            bias: lin.bias.clone(),
+                        };
+                        let gotv = host(reflex_kernels::linear(&view, x.clone()));
+                        self.record(
+                            group,
+                            format!("[{m}, {k}]·view[{k}, {n}]"),
+                            dt,
+                            &gotv,
+                            &r,
+                            &want,
+                            true,
+                        );
+                        // A checkpoint's layout: the [N, K] matrix transposed as a strided view.
+                        let wt: Vec<f32> = (0..k * n).map(|i| wv[(i % k) * n + i / k]).collect();
+                        let transposed = Linear {
+                            weight: Param::from_tensor(
+                                f32_tensor(&wt, [n, k], &dev).cast(dt).swap_dims(0, 1),
+                            ),
+                            bias: lin.bias.clone(),
+                        };
+                        let gott = host(reflex_kernels::linear(&transposed, x.clone()));
+                        self.record(
+                            group,
+                            format!("[{m}, {k}]·[{n}, {k}]ᵀ"),
+                            dt,
+                            &gott,
+                            &r,
+                            &want,
+                            true,
+                        );
+                    }
                 }
             }
         }
+        reflex_kernels::set_cublaslt(true);
     }
-
     fn packed(&mut self, dtype: DType) {
         let dev = self.device.clone();
         let (x, xv) = normal(&mut self.rng, [DYN, EXPERT], 1.0, &dev, dtype);
@@ -1004,6 +1010,7 @@ fn main() {
         suite.checks.len(),
         failed
     );
+    println!("cuBLASLt: {:?}", reflex_kernels::cublaslt_status());
     if let Some(path) = json {
         let rows: Vec<serde_json::Value> = suite
             .checks
@@ -1021,5 +1028,14 @@ fn main() {
     }
     if failed > 0 {
         std::process::exit(1);
+    }
+}
+
+/// The kernel name a `linear` check records: which GEMM actually ran it.
+fn gemm_group(cublas: bool) -> &'static str {
+    match (cublas, reflex_kernels::cublaslt_status()) {
+        (true, reflex_kernels::CublasStatus::Active) => "linear cublaslt",
+        (true, _) => "linear (cuBLASLt did not run: tensor-core)",
+        (false, _) => "linear tensor-core",
     }
 }
