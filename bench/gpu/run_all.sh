@@ -32,7 +32,8 @@
 #   REFLEX_RUNS="pi0 pi05 smolvla pi0_n1 pi0_f32"   in this order; the table needs the first three;
 #                     also pi0_unfused (reflex-kernels off), pi0_n1_notc / pi0_notc (no tensor-core
 #                     GEMM and attention), pi0_nocapture (loop not a CUDA graph), pi0_n1_nocapobs
-#                     (the frame encode op by op, not a recorded CUDA graph) and pi0_ctas3
+#                     (the frame encode op by op, not a recorded CUDA graph), pi0_n1_nocublas /
+#                     pi0_nocublas (every projection on the tensor-core GEMM, not cuBLASLt) and pi0_ctas3
 #                     (N=10 with the attention planner set for 3 resident CTAs per SM)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
@@ -248,10 +249,14 @@ stage_reflex() {
             # The same as pi0_n1 with every frame encode run op by op instead of replayed as a
             # CUDA graph (bench's default on cuda since 2026-12-13): the encode graph's A/B.
             pi0_n1_nocapobs) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture-observe" ;;
+            # The same as pi0_n1 / pi0 with every projection on reflex-kernels' tensor-core GEMM
+            # instead of cuBLASLt (the default where libcublasLt and CUPTI load): the GEMM A/B.
+            pi0_n1_nocublas) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-cublaslt" ;;
+            pi0_nocublas) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --no-cublaslt" ;;
             # The N=10 chunk with the attention planner set for 3 resident CTAs per SM (the plan
             # before it knew the kernel fits 2): the planner's A/B against pi0.
             pi0_ctas3) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-ctas-per-sm 3" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_ctas3)"; continue ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi

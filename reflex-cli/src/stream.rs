@@ -67,6 +67,17 @@ pub(crate) fn kernels_label(device: &Device) -> &'static str {
     }
 }
 
+/// Which library ran the bf16/f16 projections so far: `cublaslt`, or `tensor-core` with the
+/// reason cuBLASLt did not run, or `untried` (no projection asked, e.g. on the CPU).
+pub(crate) fn gemm_library() -> String {
+    match reflex_kernels::cublaslt_status() {
+        reflex_kernels::CublasStatus::Active => "cublaslt".into(),
+        reflex_kernels::CublasStatus::Off => "tensor-core (cuBLASLt off)".into(),
+        reflex_kernels::CublasStatus::Untried => "untried".into(),
+        reflex_kernels::CublasStatus::Failed(why) => format!("tensor-core (cuBLASLt: {why})"),
+    }
+}
+
 /// What the model-generic part of a streaming command needs to know about the checkpoint.
 pub(crate) struct Setup {
     pub label: String,

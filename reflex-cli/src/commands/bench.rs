@@ -486,19 +486,9 @@ fn go<M: StreamingModel + 'static>(
         hz: args.hz,
         sim_seconds: args.sim_seconds,
         tensor_cores: args.device == DeviceArg::Cuda && !args.unfused && !args.no_tensor_cores,
-        gemm: gemm_library(),
+        gemm: crate::stream::gemm_library(),
         attn_ctas_per_sm: reflex_kernels::attention_ctas_per_sm(),
     })
-}
-
-/// What ran the projections (see [`BenchReport::gemm`]).
-fn gemm_library() -> String {
-    match reflex_kernels::cublaslt_status() {
-        reflex_kernels::CublasStatus::Active => "cublaslt".into(),
-        reflex_kernels::CublasStatus::Off => "tensor-core (cuBLASLt off)".into(),
-        reflex_kernels::CublasStatus::Untried => "untried".into(),
-        reflex_kernels::CublasStatus::Failed(why) => format!("tensor-core (cuBLASLt: {why})"),
-    }
 }
 
 /// A latency case resampling the measured `samples_ms`.

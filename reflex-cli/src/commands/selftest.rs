@@ -82,6 +82,8 @@ pub struct SelftestRow {
     pub pass: bool,
     /// Seconds the device side took (build, chunk, stream).
     pub device_s: f64,
+    /// Which library ran the projections by the end of this row (`crate::stream::gemm_library`).
+    pub gemm: String,
 }
 
 /// Runs the command.
@@ -166,6 +168,7 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
                 // NaN compares false: a NaN anywhere fails.
                 pass: chunk_rel <= tolerance && stream_rel <= tolerance && capture_ok,
                 device_s: t0.elapsed().as_secs_f64(),
+                gemm: crate::stream::gemm_library(),
             });
         }
     }
@@ -286,6 +289,9 @@ fn table(device: DeviceArg, kernels: &str, rows: &[SelftestRow]) -> String {
             if r.pass { "pass" } else { "FAIL" },
             r.device_s
         );
+    }
+    if let Some(r) = rows.last() {
+        t += &format!("\nprojections (bf16/f16): {}\n", r.gemm);
     }
     t
 }
