@@ -16,6 +16,13 @@ mod stream;
 #[cfg(feature = "cuda")]
 pub(crate) use self::gemm::try_gemm;
 
+#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+/// A pointer as C's `%p` prints it (`0x…`); `None` for null or anything else.
+fn parse_pointer(v: &str) -> Option<usize> {
+    let hex = v.trim().strip_prefix("0x")?;
+    usize::from_str_radix(hex, 16).ok().filter(|&p| p != 0)
+}
+
 /// Why cuBLASLt is not running.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum CublasReason {
@@ -212,6 +219,20 @@ mod gemm {
                 }
                 false
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_pointer;
+
+    #[test]
+    fn pointers_parse_as_printf_prints_them() {
+        assert_eq!(parse_pointer("0x7f3a5c001230"), Some(0x7f3a_5c00_1230));
+        assert_eq!(parse_pointer(" 0x10\n"), Some(16));
+        for bad in ["(nil)", "0x0", "7f3a", "", "0xzz"] {
+            assert_eq!(parse_pointer(bad), None, "{bad:?}");
         }
     }
 }

@@ -131,8 +131,7 @@ fn probe(client: &Client) -> Result<usize, CublasError> {
         launch_probe(client)?;
         return std::env::var(STREAM_ENV)
             .ok()
-            .and_then(|v| usize::from_str_radix(v.trim_start_matches("0x"), 16).ok())
-            .filter(|&s| s != 0)
+            .and_then(|v| super::parse_pointer(&v))
             .ok_or(CublasError::Cupti {
                 call: "cuptiSubscribe",
                 code,
