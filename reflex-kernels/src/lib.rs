@@ -111,7 +111,7 @@ pub use activation::activation;
 pub use attention::{attention_mask, dynamic_attention};
 pub use cublas::{CublasReason, CublasStatus, cublaslt_status};
 pub use error::KernelError;
-pub use gemm::{GemmStrategy, linear, matmul, row_major_weight};
+pub use gemm::{CUBLASLT_MIN_ROWS, GemmStrategy, linear, matmul, row_major_weight};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
 pub use layer_norm::{layer_norm, layer_norm_module};
 pub use merge::{GatherPlan, GatherRun, merge_gather};

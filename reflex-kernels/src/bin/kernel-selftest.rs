@@ -780,7 +780,7 @@ impl Suite {
                         })
                     };
                     let got = host(reflex_kernels::linear(&lin, x.clone()));
-                    let group = gemm_group(cublas);
+                    let group = gemm_group(cublas, m);
                     let case = format!(
                         "[{m}, {k}]·[{k}, {n}]{}",
                         if with_bias { " + b" } else { "" }
@@ -1031,9 +1031,10 @@ fn main() {
     }
 }
 
-/// The kernel name a `linear` check records: which GEMM actually ran it.
-fn gemm_group(cublas: bool) -> &'static str {
+/// The kernel name a `linear` check of `rows` rows records: which GEMM actually ran it.
+fn gemm_group(cublas: bool, rows: usize) -> &'static str {
     match (cublas, reflex_kernels::cublaslt_status()) {
+        (true, _) if rows < reflex_kernels::CUBLASLT_MIN_ROWS => "linear tensor-core (few rows)",
         (true, reflex_kernels::CublasStatus::Active) => "linear cublaslt",
         (true, _) => "linear (cuBLASLt did not run: tensor-core)",
         (false, _) => "linear tensor-core",
