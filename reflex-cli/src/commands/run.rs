@@ -64,6 +64,11 @@ pub struct RunArgs {
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
     pub no_capture: bool,
+    /// Run every frame encode (`observe`) op by op instead of replaying it as a recorded CUDA
+    /// graph (the default on `cuda` unless `--no-capture`; the recording keeps ~2 GB of device
+    /// memory for full-size Pi0; the CPU never records).
+    #[arg(long)]
+    pub no_capture_observe: bool,
     /// Print the summary as JSON instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -180,7 +185,9 @@ fn go<M: StreamingModel + 'static>(
     let tokens = synthetic_prompt(args.text_tokens, s.vocab);
     let frame_len = model.frame_len(s.cameras, tokens.len());
     let capture = args.device == DeviceArg::Cuda && !args.no_capture;
-    let config = StreamConfig::new(args.window, 0, frame_len).with_capture_loop(capture);
+    let config = StreamConfig::new(args.window, 0, frame_len)
+        .with_capture_loop(capture)
+        .with_capture_observe(capture && !args.no_capture_observe);
     let geometry = model.geometry();
     let chunk_size = geometry.chunk;
     let execute = args.execute.unwrap_or(chunk_size);
