@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use std::ffi::c_void;
 use std::sync::{Mutex, OnceLock};
 
-use super::CublasError;
+use super::CublasReason;
 use super::layout::{ColMajor, LtProblem};
 
 type Status = i32;
@@ -106,6 +106,8 @@ struct Plan {
 pub(crate) struct Lt {
     fns: Fns,
     handle: Handle,
+    /// The heuristic's preference, the same for every problem (workspace size, alignment).
+    pref: Handle,
     plans: Mutex<HashMap<LtProblem, Plan>>,
     _lib: libloading::Library,
 }
@@ -115,28 +117,28 @@ pub(crate) struct Lt {
 unsafe impl Send for Lt {}
 unsafe impl Sync for Lt {}
 
-fn check(call: &'static str, status: Status) -> Result<(), CublasError> {
+fn check(call: &'static str, status: Status) -> Result<(), CublasReason> {
     if status == 0 {
         Ok(())
     } else {
-        Err(CublasError::Status { call, status })
+        Err(CublasReason::Status { call, status })
     }
 }
 
 /// The process's cuBLASLt, loaded on first use.
-pub(crate) fn lt() -> Result<&'static Lt, CublasError> {
-    static LT: OnceLock<Result<Lt, CublasError>> = OnceLock::new();
+pub(crate) fn lt() -> Result<&'static Lt, CublasReason> {
+    static LT: OnceLock<Result<Lt, CublasReason>> = OnceLock::new();
     LT.get_or_init(load).as_ref().map_err(Clone::clone)
 }
 
-fn load() -> Result<Lt, CublasError> {
+fn load() -> Result<Lt, CublasReason> {
     let (lib, _) = super::dylib::open("REFLEX_CUBLASLT", &["libcublasLt.so.13", "libcublasLt.so"])
-        .ok_or(CublasError::NoCublasLt)?;
+        .ok_or(CublasReason::NoCublasLt)?;
     macro_rules! sym {
         ($name:literal) => {
             // SAFETY: the field's type is the symbol's C signature (cublasLt.h).
             *unsafe { lib.get(concat!($name, "\0").as_bytes()) }
-                .map_err(|_| CublasError::Symbol($name))?
+                .map_err(|_| CublasReason::Symbol($name))?
         };
     }
     let fns = Fns {
@@ -152,12 +154,24 @@ fn load() -> Result<Lt, CublasError> {
     let mut handle: Handle = std::ptr::null_mut();
     // SAFETY: writes the handle on success.
     check("cublasLtCreate", unsafe { (fns.create)(&mut handle) })?;
-    Ok(Lt {
+    let mut lt = Lt {
         fns,
         handle,
+        pref: std::ptr::null_mut(),
         plans: Mutex::new(HashMap::new()),
         _lib: lib,
-    })
+    };
+    let mut pref: Handle = std::ptr::null_mut();
+    // SAFETY: writes the preference on success.
+    check("cublasLtMatmulPreferenceCreate", unsafe {
+        (lt.fns.pref_create)(&mut pref)
+    })?;
+    lt.pref_attr(pref, PREF_MAX_WORKSPACE, &(WORKSPACE_BYTES as u64))?;
+    for attr in PREF_MIN_ALIGN {
+        lt.pref_attr(pref, attr, &MIN_ALIGN)?;
+    }
+    lt.pref = pref;
+    Ok(lt)
 }
 
 /// Device pointers of one call.
@@ -170,21 +184,21 @@ pub(crate) struct Operands {
 }
 
 impl Lt {
-    fn set<T>(
-        &self,
-        f: unsafe extern "C" fn(Handle, u32, *const c_void, usize) -> Status,
-        on: Handle,
-        attr: u32,
-        v: &T,
-        call: &'static str,
-    ) -> Result<(), CublasError> {
+    fn desc_attr<T>(&self, desc: Handle, attr: u32, v: &T) -> Result<(), CublasReason> {
         // SAFETY: `v` is the attribute's value type, read for its size only.
-        check(call, unsafe {
-            f(on, attr, v as *const T as *const c_void, size_of::<T>())
+        check("cublasLtMatmulDescSetAttribute", unsafe {
+            (self.fns.desc_set)(desc, attr, v as *const T as *const c_void, size_of::<T>())
         })
     }
 
-    fn layout(&self, ty: i32, l: ColMajor) -> Result<Handle, CublasError> {
+    fn pref_attr<T>(&self, pref: Handle, attr: u32, v: &T) -> Result<(), CublasReason> {
+        // SAFETY: as in `desc_attr`.
+        check("cublasLtMatmulPreferenceSetAttribute", unsafe {
+            (self.fns.pref_set)(pref, attr, v as *const T as *const c_void, size_of::<T>())
+        })
+    }
+
+    fn layout(&self, ty: i32, l: ColMajor) -> Result<Handle, CublasReason> {
         let mut h: Handle = std::ptr::null_mut();
         // SAFETY: writes the layout on success.
         check("cublasLtMatrixLayoutCreate", unsafe {
@@ -193,65 +207,23 @@ impl Lt {
         Ok(h)
     }
 
-    fn plan(&self, p: &LtProblem) -> Result<Plan, CublasError> {
+    fn plan(&self, p: &LtProblem) -> Result<Plan, CublasReason> {
         let ty = if p.f16 { R_16F } else { R_16BF };
         let mut desc: Handle = std::ptr::null_mut();
         // SAFETY: writes the descriptor on success.
         check("cublasLtMatmulDescCreate", unsafe {
             (self.fns.desc_create)(&mut desc, COMPUTE_32F, R_32F)
         })?;
-        let ds = self.fns.desc_set;
-        self.set(
-            ds,
-            desc,
-            DESC_TRANSA,
-            &OP_N,
-            "cublasLtMatmulDescSetAttribute",
-        )?;
-        self.set(
-            ds,
-            desc,
-            DESC_TRANSB,
-            &OP_N,
-            "cublasLtMatmulDescSetAttribute",
-        )?;
+        self.desc_attr(desc, DESC_TRANSA, &OP_N)?;
+        self.desc_attr(desc, DESC_TRANSB, &OP_N)?;
         if p.bias {
-            self.set(
-                ds,
-                desc,
-                DESC_EPILOGUE,
-                &EPILOGUE_BIAS,
-                "cublasLtMatmulDescSetAttribute",
-            )?;
+            self.desc_attr(desc, DESC_EPILOGUE, &EPILOGUE_BIAS)?;
         }
         let (a, b, d) = (
             self.layout(ty, p.a)?,
             self.layout(ty, p.b)?,
             self.layout(ty, p.d)?,
         );
-        let mut pref: Handle = std::ptr::null_mut();
-        // SAFETY: writes the preference on success.
-        check("cublasLtMatmulPreferenceCreate", unsafe {
-            (self.fns.pref_create)(&mut pref)
-        })?;
-        let ps = self.fns.pref_set;
-        let ws = WORKSPACE_BYTES as u64;
-        self.set(
-            ps,
-            pref,
-            PREF_MAX_WORKSPACE,
-            &ws,
-            "cublasLtMatmulPreferenceSetAttribute",
-        )?;
-        for attr in PREF_MIN_ALIGN {
-            self.set(
-                ps,
-                pref,
-                attr,
-                &MIN_ALIGN,
-                "cublasLtMatmulPreferenceSetAttribute",
-            )?;
-        }
         let mut found = [Heuristic {
             algo: Algo { data: [0; 8] },
             workspace_size: 0,
@@ -269,14 +241,14 @@ impl Lt {
                 b,
                 d,
                 d,
-                pref,
+                self.pref,
                 1,
                 found.as_mut_ptr(),
                 &mut count,
             )
         })?;
         if count < 1 || found[0].state != 0 {
-            return Err(CublasError::NoAlgorithm);
+            return Err(CublasReason::NoAlgorithm);
         }
         Ok(Plan {
             desc,
@@ -288,35 +260,21 @@ impl Lt {
         })
     }
 
-    /// Makes `p`'s plan if it is new (host work only: call it before a capture records).
-    pub(crate) fn prepare(&self, p: &LtProblem) -> Result<(), CublasError> {
-        let mut plans = self.plans.lock().unwrap_or_else(|e| e.into_inner());
-        if !plans.contains_key(p) {
-            let plan = self.plan(p)?;
-            plans.insert(*p, plan);
-        }
-        Ok(())
-    }
-
-    /// Enqueues `p` on `stream`.
+    /// Enqueues `p` on `stream`, making its plan first if it is new (host work only).
     pub(crate) fn run(
         &self,
         p: &LtProblem,
         ops: &Operands,
         stream: *mut c_void,
-    ) -> Result<(), CublasError> {
-        self.prepare(p)?;
-        let plans = self.plans.lock().unwrap_or_else(|e| e.into_inner());
+    ) -> Result<(), CublasReason> {
+        let mut plans = self.plans.lock().unwrap_or_else(|e| e.into_inner());
+        if !plans.contains_key(p) {
+            let plan = self.plan(p)?;
+            plans.insert(*p, plan);
+        }
         let plan = &plans[p];
         if let Some(bias) = ops.bias {
-            let ptr = bias as *const c_void;
-            self.set(
-                self.fns.desc_set,
-                plan.desc,
-                DESC_BIAS_POINTER,
-                &ptr,
-                "cublasLtMatmulDescSetAttribute",
-            )?;
+            self.desc_attr(plan.desc, DESC_BIAS_POINTER, &(bias as *const c_void))?;
         }
         let (alpha, beta) = (1.0f32, 0.0f32);
         // SAFETY: the pointers are live device allocations of the layouts' sizes (the caller

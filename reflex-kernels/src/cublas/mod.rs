@@ -69,9 +69,6 @@ impl core::fmt::Display for CublasReason {
     }
 }
 
-#[cfg(feature = "cuda")]
-pub(crate) type CublasError = CublasReason;
-
 /// Where the projection GEMM stands in this process.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum CublasStatus {
@@ -110,12 +107,12 @@ mod gemm {
     use cubecl::server::Handle;
 
     use super::layout::LtProblem;
-    use super::{CublasError, CublasStatus, lt, stream};
+    use super::{CublasReason, CublasStatus, lt, stream};
 
     type Server = <cubecl::cuda::CudaRuntime as Runtime>::Server;
 
     static USED: AtomicBool = AtomicBool::new(false);
-    static FAILED: OnceLock<CublasError> = OnceLock::new();
+    static FAILED: OnceLock<CublasReason> = OnceLock::new();
 
     pub(super) fn status() -> CublasStatus {
         if let Some(r) = FAILED.get() {
@@ -130,10 +127,10 @@ mod gemm {
     }
 
     /// A device pointer, and what keeps it in place while held.
-    fn pointer(client: &Client, h: &Handle) -> Result<(u64, Box<dyn Any + Send>), CublasError> {
+    fn pointer(client: &Client, h: &Handle) -> Result<(u64, Box<dyn Any + Send>), CublasReason> {
         let r = client
             .get_resource::<Server>(h.clone())
-            .map_err(|_| CublasError::Cubecl)?;
+            .map_err(|_| CublasReason::Cubecl)?;
         let ptr = r.resource().ptr;
         Ok((ptr, Box::new(r)))
     }
@@ -145,7 +142,7 @@ mod gemm {
         _pin: Box<dyn Any + Send>,
     }
 
-    fn workspace(client: &Client, stream: usize) -> Result<u64, CublasError> {
+    fn workspace(client: &Client, stream: usize) -> Result<u64, CublasReason> {
         static WS: Mutex<Option<HashMap<usize, Workspace>>> = Mutex::new(None);
         let mut all = WS.lock().unwrap_or_else(|e| e.into_inner());
         let all = all.get_or_insert_with(HashMap::new);
@@ -171,10 +168,9 @@ mod gemm {
         bias: Option<&CubeTensor>,
         out: &CubeTensor,
         p: &LtProblem,
-    ) -> Result<(), CublasError> {
+    ) -> Result<(), CublasReason> {
         let client = &x.client;
         let lt = lt::lt()?;
-        lt.prepare(p)?;
         let stream = stream::current(client)?;
         let workspace = workspace(client, stream as usize)?;
         // Each pointer is a blocking round trip to cubecl's device thread, so once the last

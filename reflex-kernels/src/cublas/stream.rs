@@ -13,7 +13,7 @@ use std::sync::{Mutex, OnceLock};
 
 use cubecl::prelude::*;
 
-use super::CublasError;
+use super::CublasReason;
 use crate::kernels::precompiled::Precompiled;
 
 const PROBE_ENTRY: &str = "reflex_stream_probe";
@@ -69,7 +69,7 @@ struct Cupti {
     _lib: libloading::Library,
 }
 
-fn cupti() -> Result<&'static Cupti, CublasError> {
+fn cupti() -> Result<&'static Cupti, CublasReason> {
     static CUPTI: OnceLock<Option<Cupti>> = OnceLock::new();
     CUPTI
         .get_or_init(|| {
@@ -85,7 +85,7 @@ fn cupti() -> Result<&'static Cupti, CublasError> {
             }
         })
         .as_ref()
-        .ok_or(CublasError::NoCupti)
+        .ok_or(CublasReason::NoCupti)
 }
 
 /// The stream the probe launch named (0: not seen yet).
@@ -113,13 +113,13 @@ unsafe extern "C" fn on_launch(_user: *mut c_void, domain: u32, cbid: u32, data:
 
 /// The probe: one no-op launch through cubecl, then a flush, which returns once cubecl's device
 /// thread has made every earlier launch of this thread's stream (the probe's included).
-fn launch_probe(client: &Client) -> Result<(), CublasError> {
+fn launch_probe(client: &Client) -> Result<(), CublasReason> {
     let buf = client.empty(4);
     Precompiled::new(PROBE_BODY, "", PROBE_ENTRY, 32).launch(client, [1, 1, 1], vec![buf]);
-    client.flush().map_err(|_| CublasError::Cubecl)
+    client.flush().map_err(|_| CublasReason::Cubecl)
 }
 
-fn probe(client: &Client) -> Result<usize, CublasError> {
+fn probe(client: &Client) -> Result<usize, CublasReason> {
     let _one = PROBING.lock().unwrap_or_else(|e| e.into_inner());
     let cupti = cupti()?;
     SEEN.store(0, Ordering::SeqCst);
@@ -132,13 +132,13 @@ fn probe(client: &Client) -> Result<usize, CublasError> {
         return std::env::var(STREAM_ENV)
             .ok()
             .and_then(|v| super::parse_pointer(&v))
-            .ok_or(CublasError::Cupti {
+            .ok_or(CublasReason::Cupti {
                 call: "cuptiSubscribe",
                 code,
             });
     }
     if code != 0 {
-        return Err(CublasError::Cupti {
+        return Err(CublasReason::Cupti {
             call: "cuptiSubscribe",
             code,
         });
@@ -148,7 +148,7 @@ fn probe(client: &Client) -> Result<usize, CublasError> {
             // SAFETY: `sub` is a live subscriber.
             let code = unsafe { (cupti.enable)(1, sub, DOMAIN_DRIVER, cbid) };
             if code != 0 {
-                return Err(CublasError::Cupti {
+                return Err(CublasReason::Cupti {
                     call: "cuptiEnableCallback",
                     code,
                 });
@@ -156,7 +156,7 @@ fn probe(client: &Client) -> Result<usize, CublasError> {
         }
         launch_probe(client)?;
         match SEEN.load(Ordering::SeqCst) {
-            0 => Err(CublasError::ProbeMissed),
+            0 => Err(CublasReason::ProbeMissed),
             s => Ok(s),
         }
     })();
@@ -171,7 +171,7 @@ thread_local! {
 }
 
 /// cubecl's stream for work submitted from this thread (a `CUstream`), probed on first use.
-pub(crate) fn current(client: &Client) -> Result<*mut c_void, CublasError> {
+pub(crate) fn current(client: &Client) -> Result<*mut c_void, CublasReason> {
     let cached = STREAM.with(Cell::get);
     if cached != 0 {
         return Ok(cached as *mut c_void);
