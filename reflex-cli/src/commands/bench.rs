@@ -60,8 +60,9 @@ pub struct BenchArgs {
     /// runs them).
     #[arg(long)]
     pub no_tensor_cores: bool,
-    /// Run every bf16/f16 projection on reflex-kernels' tensor-core GEMM instead of cuBLASLt
-    /// (cuBLASLt is the default where libcublasLt and CUPTI load): the GEMM A/B.
+    /// Run every bf16/f16 projection on reflex-kernels' tensor-core GEMM (by default those of
+    /// `CUBLASLT_MIN_ROWS` rows or more run cuBLASLt where libcublasLt and CUPTI load): the GEMM
+    /// A/B.
     #[arg(long)]
     pub no_cublaslt: bool,
     /// Resident tensor-core attention CTAs per multiprocessor that the attention's key-split
@@ -244,7 +245,7 @@ pub struct BenchReport {
     /// Whether reflex-kernels' tensor-core kernels could run: on `cuda` with fused kernels and
     /// without `--no-tensor-cores` (they also need bf16/f16).
     pub tensor_cores: bool,
-    /// Which library ran the projections: `cublaslt`, or `tensor-core` with the reason
+    /// Which library ran the projections: cuBLASLt (from `CUBLASLT_MIN_ROWS` rows), or `tensor-core` with the reason
     /// cuBLASLt did not run (`off` when switched off, `untried` when no projection asked).
     pub gemm: String,
     /// The attention planner's resident CTAs per multiprocessor (`--attn-ctas-per-sm`).
