@@ -34,7 +34,9 @@
 #                     GEMM and attention), pi0_nocapture (loop not a CUDA graph), pi0_n1_nocapobs
 #                     (the frame encode op by op, not a recorded CUDA graph), pi0_n1_nocublas /
 #                     pi0_nocublas (every projection on the tensor-core GEMM, not cuBLASLt) and pi0_ctas3
-#                     (N=10 with the attention planner set for 3 resident CTAs per SM)
+#                     (N=10 with the attention planner set for 3 resident CTAs per SM), pi0_n1_mk32 /
+#                     pi0_n1_mk16 (N=1 with attention key splits of at least 32 / 16 keys), pi0_n1_cupti
+#                     (N=1 with CUPTI left attached after the cuBLASLt stream probe)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
@@ -226,13 +228,14 @@ stage_kernels() {
 }
 
 stage_reflex() {
-    local r t want args
+    local r t want args envs
     if [ ! -x "$BIN/reflex" ]; then
         for r in $REFLEX_RUNS; do skip "reflex_$r" "no $BIN/reflex"; done
         return 0
     fi
     "$BIN/reflex" --version > "$OUT/reflex_version.txt" 2>&1
     for r in $REFLEX_RUNS; do
+        envs=""
         case $r in
             pi0) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10" ;;
             pi05) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1" ;;
@@ -256,12 +259,19 @@ stage_reflex() {
             # The N=10 chunk with the attention planner set for 3 resident CTAs per SM (the plan
             # before it knew the kernel fits 2): the planner's A/B against pi0.
             pi0_ctas3) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-ctas-per-sm 3" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3)"; continue ;;
+            # pi0_n1 with attention key splits of at least 32 / 16 keys (default 64, which
+            # leaves N=1's 8 splits x 7 row blocks on 56 of 132 SMs): the split planner's A/B.
+            pi0_n1_mk32) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-min-keys 32" ;;
+            pi0_n1_mk16) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-min-keys 16" ;;
+            # pi0_n1 with CUPTI left attached after cuBLASLt's stream probe (default: detached
+            # with cuptiFinalize): the detach's A/B.
+            pi0_n1_cupti) want=$T_PI0_N1; envs="REFLEX_CUPTI_FINALIZE=0"; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi
         # shellcheck disable=SC2086 # args are lists of flags
-        step "reflex_$r" "$t" "$BIN/reflex" bench $args --device cuda --text-tokens 48 \
+        step "reflex_$r" "$t" env $envs "$BIN/reflex" bench $args --device cuda --text-tokens 48 \
             --chunks "$RX_CHUNKS" --warmup "$RX_WARMUP" --sweep-chunks "$RX_SWEEP" --sim-seconds 10 \
             $RX_EXTRA --json "$OUT/reflex_$r.json"
     done

@@ -47,6 +47,9 @@ WORKLOADS = [
     ("pi0_n1_nocapture", "Pi0 N=1 (loop op by op, no graph)"),
     ("pi0_n1_nocublas", "Pi0 N=1 (tensor-core GEMM, no cuBLASLt)"),
     ("pi0_n10_nocublas", "Pi0 N=10 (tensor-core GEMM, no cuBLASLt)"),
+    ("pi0_n1_cupti", "Pi0 N=1 (CUPTI left attached after the stream probe)"),
+    ("pi0_n1_mk32", "Pi0 N=1 (attention splits of >= 32 keys)"),
+    ("pi0_n1_mk16", "Pi0 N=1 (attention splits of >= 16 keys)"),
 ]
 MAIN = ("pi0_n1", "pi0_n10", "pi05_n1", "smolvla_n1")
 REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, for the notes)
@@ -58,7 +61,12 @@ REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, fo
     "pi0_nocapture": "pi0_n1_nocapture",
     "pi0_n1_nocublas": "pi0_n1_nocublas",
     "pi0_nocublas": "pi0_n10_nocublas",
+    "pi0_n1_cupti": "pi0_n1_cupti",
+    "pi0_n1_mk32": "pi0_n1_mk32",
+    "pi0_n1_mk16": "pi0_n1_mk16",
 }
+OPTIONAL_RUNS = ("pi0_n1", "pi0_f32", "pi0_nocapture", "pi0_n1_nocublas", "pi0_nocublas",
+                 "pi0_n1_cupti", "pi0_n1_mk32", "pi0_n1_mk16")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -353,7 +361,7 @@ def build(files, status):
             gemm = f"GEMM: {rep['gemm']}" if rep.get("gemm") else ""
             table[wid].extend(reflex_rows(run, rep, mem, gemm))
         else:
-            if run in ("pi0_n1", "pi0_f32", "pi0_nocapture", "pi0_n1_nocublas", "pi0_nocublas") and step not in status and fname not in files:
+            if run in OPTIONAL_RUNS and step not in status and fname not in files:
                 continue  # optional runs
             table[wid].append(stub("Reflex", fname, step_state(status, step, files, fname)))
     # Pi0 N=1 from the pi0 run's sweep when there is no N=1 run.

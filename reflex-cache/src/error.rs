@@ -123,6 +123,17 @@ pub enum CacheError {
         /// The layout's dynamic length `S`.
         dynamic_len: usize,
     },
+    /// A [`DynamicRowsPlan`](crate::DynamicRowsPlan) made for a merge with another `D` offset
+    /// (the window held another number of frames).
+    #[error(
+        "dynamic-rows plan made for D at row {planned}, the merged buffer's D is at row {offset}"
+    )]
+    StaleDynamicPlan {
+        /// The `D` offset the plan was made for.
+        planned: usize,
+        /// The current merge's `D` offset.
+        offset: usize,
+    },
     /// A merged-buffer operation was called outside `merge() .. split()`.
     #[error("{0}: the cache is not merged (call merge() first)")]
     NotMerged(&'static str),

@@ -112,6 +112,22 @@ pub trait WindowGather {
     ) -> Result<(Tensor<3>, Tensor<3>), GatherError>;
 }
 
+/// What [`KvCache::dynamic_rows_plan`] prepares for [`KvCache::write_dynamic_rows_with`]: the
+/// gather's plan and the merge it was made for.
+#[derive(Debug, Clone)]
+pub struct DynamicRowsPlan<P> {
+    plan: P,
+    rows: usize,
+    offset: usize,
+}
+
+impl<P> DynamicRowsPlan<P> {
+    /// Rows written.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+}
+
 /// This crate's own window gather (what [`KvCache::merge`] uses): the plan's rows as maximal runs
 /// of consecutive ring rows (at most two: before and after the wrap), each rotated and written
 /// with one op per layer.
@@ -675,6 +691,86 @@ impl KvCache {
         Ok(())
     }
 
+    /// A plan for [`write_dynamic_rows_with`](Self::write_dynamic_rows_with): rows
+    /// `[start, start + rows)` of `D` in this merge, their keys rotated by `gather` with `cos`,
+    /// `sin` (`[rows, head_dim / 2]`, f32, at those rows' [`MergedContext::dynamic_positions`]).
+    /// Made once and reused by every layer and every denoising step of the merged layout.
+    ///
+    /// # Errors
+    /// Not merged; [`CacheError::DynamicRows`] if `start + rows > S` or `rows = 0`; the
+    /// gather's own (wrapped).
+    pub fn dynamic_rows_plan<G: WindowGather>(
+        &self,
+        gather: &G,
+        start: usize,
+        rows: usize,
+        cos: Tensor<2>,
+        sin: Tensor<2>,
+    ) -> Result<DynamicRowsPlan<G::Plan>, CacheError> {
+        let offset = self.merged_or_err("dynamic_rows_plan")?.dynamic_offset();
+        let s = self.layout.dynamic_len();
+        if rows == 0 || start + rows > s {
+            return Err(CacheError::DynamicRows {
+                start,
+                rows,
+                dynamic_len: s,
+            });
+        }
+        let plan = gather
+            .plan((0..rows).collect(), offset + start, cos, sin)
+            .map_err(CacheError::Gather)?;
+        Ok(DynamicRowsPlan { plan, rows, offset })
+    }
+
+    /// [`write_dynamic_rows`](Self::write_dynamic_rows) with keys **not yet rotated**: `gather`
+    /// rotates them into `D` as it copies (one fused kernel for K and V on CUDA, where the
+    /// rotation and two row writes are otherwise three launches). `k`, `v` `[rows, kv_heads,
+    /// head_dim]` may be strided views.
+    ///
+    /// # Errors
+    /// Not merged; [`CacheError::StaleDynamicPlan`] for a plan of another merged layout; layer
+    /// out of range; wrong shape (the plan's row count), dtype or device; the gather's own, after
+    /// which the layer's merged buffers are zeroed (as a failed [`merge_with`](Self::merge_with)).
+    pub fn write_dynamic_rows_with<G: WindowGather>(
+        &mut self,
+        gather: &G,
+        plan: &DynamicRowsPlan<G::Plan>,
+        layer: usize,
+        k: Tensor<3>,
+        v: Tensor<3>,
+    ) -> Result<(), CacheError> {
+        let offset = self
+            .merged_or_err("write_dynamic_rows_with")?
+            .dynamic_offset();
+        if plan.offset != offset {
+            return Err(CacheError::StaleDynamicPlan {
+                planned: plan.offset,
+                offset,
+            });
+        }
+        self.check_layer(layer)?;
+        self.check_tensor("dynamic K", &k, plan.rows)?;
+        self.check_tensor("dynamic V", &v, plan.rows)?;
+        let buf = &mut self.layers[layer];
+        self.merged_relocations +=
+            u64::from(!buf.merged_k.can_mut()) + u64::from(!buf.merged_v.can_mut());
+        let (shape, dtype) = (buf.merged_k.shape(), buf.merged_k.dtype());
+        let (mk, mv) = (buf.merged_k.extract(), buf.merged_v.extract());
+        match gather.gather(&plan.plan, mk, mv, &k, &v) {
+            Ok((k, v)) => {
+                (buf.merged_k, buf.merged_v) = (k, v);
+                Ok(())
+            }
+            Err(e) => {
+                for b in [&mut buf.merged_k, &mut buf.merged_v] {
+                    *b = Tensor::zeros(shape.clone(), (&self.device, dtype));
+                }
+                self.merged_relocations += 2;
+                Err(CacheError::Gather(e))
+            }
+        }
+    }
+
     /// Zeroes the `D` region of every layer (start of a chunk: nothing of the previous chunk's
     /// denoising stays visible).
     ///
@@ -1233,6 +1329,78 @@ mod tests {
             let ctx = b.merge().unwrap();
             let (k, _) = b.merged_kv(0).unwrap();
             assert_eq!(k.dims(), [ctx.active_len(), KVH, HD]);
+        }
+    }
+
+    /// Dynamic rows written through a gather (keys rotated in the copy, K/V read from strided
+    /// views) are bitwise the rows `write_dynamic_rows` writes from keys rotated beforehand; a
+    /// plan of another merge and a failing gather are typed errors.
+    #[test]
+    fn dynamic_rows_through_a_gather_equal_rotated_writes() {
+        for device in devices() {
+            let (l, f, n, s) = (1, 2, 2, 4);
+            let lay = layout(l, f, n, s, 2);
+            let mut a = KvCache::new(lay, 10000.0, DType::F32, &device).unwrap();
+            let mut b = KvCache::new(lay, 10000.0, DType::F32, &device).unwrap();
+            let p = per_layer(2, l, 0.0, &device);
+            let fr = per_layer(2, f, 100.0, &device);
+            for c in [&mut a, &mut b] {
+                c.set_prefix(&p, &p, &[true]).unwrap();
+                c.push_frame(&fr, &fr, &[true, true]).unwrap();
+            }
+            let ctx = a.merge().unwrap();
+            b.merge().unwrap();
+            let (cos, sin) = a.rope.cos_sin(&ctx.dynamic_positions()[1..4], &device);
+            // K and V as head-strided views of wider rows (as the loop's packed QKV columns).
+            let view = |base: f32| {
+                Tensor::cat(vec![rows(3, base, &device), rows(3, -1.0, &device)], 1)
+                    .narrow(1, 0, KVH)
+            };
+            let (k, v) = (view(0.25), view(900.0));
+            a.write_dynamic_rows(1, 1, apply_rotate_half(k.clone(), &cos, &sin), v.clone())
+                .unwrap();
+            let g = RowGather { fail: false };
+            let plan = b
+                .dynamic_rows_plan(&g, 1, 3, cos.clone(), sin.clone())
+                .unwrap();
+            assert_eq!(plan.rows(), 3);
+            b.write_dynamic_rows_with(&g, &plan, 1, k.clone(), v.clone())
+                .unwrap();
+            let bits = |t: Tensor<3>| host(t).iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            for layer in 0..2 {
+                let (ka, va) = a.merged_kv(layer).unwrap();
+                let (kb, vb) = b.merged_kv(layer).unwrap();
+                assert_eq!(bits(ka), bits(kb), "layer {layer} K");
+                assert_eq!(bits(va), bits(vb), "layer {layer} V");
+            }
+            assert_eq!(
+                b.dynamic_rows_plan(&g, 2, 3, cos.clone(), sin.clone())
+                    .unwrap_err(),
+                CacheError::DynamicRows {
+                    start: 2,
+                    rows: 3,
+                    dynamic_len: s
+                }
+            );
+            assert!(matches!(
+                b.write_dynamic_rows_with(&g, &plan, 1, rows(2, 0.0, &device), v.clone()),
+                Err(CacheError::Shape { .. })
+            ));
+            let err = b
+                .write_dynamic_rows_with(&RowGather { fail: true }, &plan, 1, k.clone(), v.clone())
+                .unwrap_err();
+            assert!(matches!(err, CacheError::Gather(_)), "{err:?}");
+            // A second frame moves D: the old plan is refused.
+            b.split();
+            b.push_frame(&fr, &fr, &[true, true]).unwrap();
+            let moved = b.merge().unwrap();
+            assert_eq!(
+                b.write_dynamic_rows_with(&g, &plan, 1, k, v).unwrap_err(),
+                CacheError::StaleDynamicPlan {
+                    planned: ctx.dynamic_offset(),
+                    offset: moved.dynamic_offset()
+                }
+            );
         }
     }
 

@@ -131,7 +131,7 @@ mod ring;
 pub mod rope;
 
 pub use error::{CacheError, GatherError};
-pub use kv::{CacheBytes, KvCache, WindowGather};
+pub use kv::{CacheBytes, DynamicRowsPlan, KvCache, WindowGather};
 pub use layout::{CacheLayout, KvShape, Regions};
 pub use mask::{HistoryPolicy, Mask, MaskBuilder, Region, SuffixRule, Token, may_attend};
 pub use mask_tensor::mask_tensor;

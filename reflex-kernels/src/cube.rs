@@ -119,6 +119,28 @@ pub(crate) fn row_gate<const R: usize>(gate: &Tensor<R>, xd: &[usize; R]) -> boo
     R == 1 || ((gd[0] == 1 || gd[0] == xd[0]) && gd[1..R - 1].iter().all(|&g| g == 1))
 }
 
+pub(crate) fn residual_rms_norm<const R: usize>(
+    x: Tensor<R>,
+    y: Tensor<R>,
+    weight: Tensor<1>,
+    epsilon: f64,
+    unit_offset: bool,
+) -> (Tensor<R>, Tensor<R>) {
+    let dims = x.dims();
+    let (rows, d) = rows_cols(&dims);
+    let (x, y): (Tensor<2>, Tensor<2>) = (x.reshape([rows, d]), y.reshape([rows, d]));
+    let (sum, out) = <Dispatch as FusedOps>::residual_rms_norm(
+        x.into_dispatch(),
+        y.into_dispatch(),
+        weight.into_dispatch(),
+        epsilon,
+        unit_offset,
+    );
+    let (sum, out): (Tensor<2>, Tensor<2>) =
+        (Tensor::from_dispatch(sum), Tensor::from_dispatch(out));
+    (sum.reshape(dims), out.reshape(dims))
+}
+
 pub(crate) fn gated_residual<const R: usize>(
     x: Tensor<R>,
     y: Tensor<R>,

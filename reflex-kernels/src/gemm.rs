@@ -116,11 +116,12 @@ pub fn linear<const R: usize>(lin: &Linear, x: Tensor<R>) -> Tensor<R> {
     lin.forward(x)
 }
 
-/// `w` stored row-major, for a weight about to serve many GEMMs: on a kernel device with fused
-/// kernels on, a contiguous copy when `w` is a view (the loader's transposed checkpoint
-/// matrices), so [`linear`] reads it in place instead of copying it on every call. Elsewhere `w`
-/// as it is, so CPU layouts (and bits) do not change.
-pub fn row_major_weight<const R: usize>(w: Tensor<R>) -> Tensor<R> {
+/// `w` stored row-major: on a kernel device with fused kernels on, a contiguous copy when `w` is
+/// a view, once, where later kernels would otherwise read the view strided or copy it on every
+/// call (the loader's transposed checkpoint matrices; SigLIP's transposed patch grid, which
+/// every in-place residual add would keep). Elsewhere `w` as it is, so CPU layouts (and bits)
+/// do not change.
+pub fn row_major<const R: usize>(w: Tensor<R>) -> Tensor<R> {
     #[cfg(feature = "cuda")]
     if crate::switch::use_kernel(&w) {
         return crate::cube::contiguous(w);
@@ -205,11 +206,11 @@ mod tests {
     }
 
     #[test]
-    fn row_major_weight_on_cpu_keeps_the_values() {
+    fn row_major_on_cpu_keeps_the_values() {
         let wv: Vec<f32> = (0..12).map(|i| i as f32).collect();
         for device in devices() {
             let w = tensor(&wv, [3, 4], &device).swap_dims(0, 1);
-            let kept = row_major_weight(w.clone());
+            let kept = row_major(w.clone());
             assert_eq!(kept.dims(), [4, 3]);
             assert_eq!(bits(kept), bits(w));
         }

@@ -111,16 +111,17 @@ pub use activation::activation;
 pub use attention::{attention_mask, dynamic_attention};
 pub use cublas::{CublasReason, CublasStatus, cublaslt_status};
 pub use error::KernelError;
-pub use gemm::{CUBLASLT_MIN_ROWS, GemmStrategy, linear, matmul, row_major_weight};
+pub use gemm::{CUBLASLT_MIN_ROWS, GemmStrategy, linear, matmul, row_major};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
 pub use layer_norm::{layer_norm, layer_norm_module};
 pub use merge::{GatherPlan, GatherRun, merge_gather};
-pub use norm::{adaptive_norm, fused_adaptive_norm, rms_norm};
+pub use norm::{adaptive_norm, fused_adaptive_norm, residual_rms_norm, rms_norm};
 pub use packed::{GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, SeparateQkv};
 pub use profiler::{ProfilerRange, profiler_range};
 pub use residual::gated_residual;
 pub use rope::rope;
 pub use switch::{
-    attention_ctas_per_sm, cublaslt_enabled, fused_enabled, is_kernel_device, poison_outputs,
-    set_attention_ctas_per_sm, set_cublaslt, set_fused, set_tensor_cores, tensor_cores_enabled,
+    attention_ctas_per_sm, attention_min_keys, cublaslt_enabled, fused_enabled, is_kernel_device,
+    poison_outputs, set_attention_ctas_per_sm, set_attention_min_keys, set_cublaslt, set_fused,
+    set_tensor_cores, tensor_cores_enabled,
 };

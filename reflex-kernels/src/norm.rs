@@ -39,6 +39,56 @@ pub fn rms_norm<const R: usize>(
     Ok(reference::rms_norm(x, weight, epsilon, unit_offset))
 }
 
+/// The residual add `x + y` followed by [`rms_norm`] of the sum: returns (the sum, its norm),
+/// the next residual stream and the next sublayer's input.
+///
+/// CUDA: one kernel (the sum rounded to the activation dtype, then its statistics), where the
+/// two ops are two launches. Elsewhere: [`reference::gated_residual`] then
+/// [`reference::rms_norm`], bitwise the two ops.
+///
+/// # Shapes
+/// - `x`, `y`: `[..., D]`, `weight`: `[D]` → two `[..., D]`
+///
+/// # Errors
+/// What [`rms_norm`] rejects; `y` not shaped like `x`, of another dtype or device.
+pub fn residual_rms_norm<const R: usize>(
+    x: Tensor<R>,
+    y: Tensor<R>,
+    weight: Tensor<1>,
+    epsilon: f64,
+    unit_offset: bool,
+) -> Result<(Tensor<R>, Tensor<R>), KernelError> {
+    check_float("x", &x)?;
+    check_float("y", &y)?;
+    check_float("weight", &weight)?;
+    let xd = x.dims();
+    check_dims("y", &y, &xd)?;
+    check_device("y", &y, &x.device())?;
+    if y.dtype() != x.dtype() {
+        return Err(KernelError::DType {
+            what: "y",
+            expected: x.dtype(),
+            got: y.dtype(),
+        });
+    }
+    check_dims("weight", &weight, &[xd[R - 1]])?;
+    check_device("weight", &weight, &x.device())?;
+    check_epsilon(epsilon)?;
+    #[cfg(feature = "cuda")]
+    if crate::switch::use_kernel(&x) && crate::switch::kernel_dtype(weight.dtype()) {
+        return Ok(crate::cube::residual_rms_norm(
+            x,
+            y,
+            weight,
+            epsilon,
+            unit_offset,
+        ));
+    }
+    let sum = reference::gated_residual(x, y, None);
+    let normed = reference::rms_norm(sum.clone(), weight, epsilon, unit_offset);
+    Ok((sum, normed))
+}
+
 /// Checks `scale`/`shift`-like rows `[B or 1, D]` against `x` `[B, ..., D]`.
 fn check_rows<const R: usize>(
     what: &'static str,
@@ -202,6 +252,64 @@ mod tests {
             let norm = reflex_norm::RmsNorm::from_weight(wt, 1e-6, unit_offset).unwrap();
             assert_eq!(bits(y), bits(norm.forward(xt)));
         }
+    }
+
+    #[test]
+    fn residual_rms_norm_is_bitwise_the_two_ops_and_rejects_mismatches() {
+        let (rows, d) = (6, 24);
+        let mut rng = Rng::new(2);
+        let x = rng.normals(rows * d, 3.0);
+        let y = rng.normals(rows * d, 1.0);
+        let w = rng.normals(d, 0.2);
+        for device in devices() {
+            // ndarray has no bf16.
+            let dtypes = if device == Device::flex() {
+                vec![DType::F32, DType::BF16]
+            } else {
+                vec![DType::F32]
+            };
+            for dtype in dtypes {
+                for unit_offset in [true, false] {
+                    let xt = tensor(&x, [2, rows / 2, d], &device).cast(dtype);
+                    let yt = tensor(&y, [2, rows / 2, d], &device).cast(dtype);
+                    let wt = tensor(&w, [d], &device).cast(dtype);
+                    let (sum, normed) =
+                        residual_rms_norm(xt.clone(), yt.clone(), wt.clone(), 1e-6, unit_offset)
+                            .unwrap();
+                    let want_sum = crate::gated_residual(xt, yt, None).unwrap();
+                    let want = rms_norm(want_sum.clone(), wt, 1e-6, unit_offset).unwrap();
+                    assert_eq!(bits(sum), bits(want_sum), "{dtype:?} {unit_offset}: sum");
+                    assert_eq!(bits(normed), bits(want), "{dtype:?} {unit_offset}: norm");
+                }
+            }
+        }
+        let device = Device::flex();
+        let x = Tensor::<2>::ones([2, 4], &device);
+        let w = Tensor::<1>::ones([4], &device);
+        assert!(matches!(
+            residual_rms_norm(
+                x.clone(),
+                Tensor::ones([2, 3], &device),
+                w.clone(),
+                1e-6,
+                true
+            ),
+            Err(KernelError::Shape { what: "y", .. })
+        ));
+        assert!(matches!(
+            residual_rms_norm(
+                x.clone(),
+                x.clone().cast(DType::BF16),
+                w.clone(),
+                1e-6,
+                true
+            ),
+            Err(KernelError::DType { what: "y", .. })
+        ));
+        assert!(matches!(
+            residual_rms_norm(x.clone(), x.clone(), Tensor::ones([3], &device), 1e-6, true),
+            Err(KernelError::Shape { what: "weight", .. })
+        ));
     }
 
     #[test]

@@ -23,6 +23,16 @@ pub trait FusedOps: Backend {
         unit_offset: bool,
     ) -> FloatTensor<Self>;
 
+    /// The residual add then RMSNorm, fused: `x`, `y` `[rows, D]`, `weight` `[D]` →
+    /// (`x + y` rounded to `x`'s dtype, its [`FusedOps::rms_norm`]).
+    fn residual_rms_norm(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        epsilon: f64,
+        unit_offset: bool,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
+
     /// Adaptive norm rows: `x` `[B·T, D]`, `scale`/`shift` `[B or 1, D]` (row `r` uses row
     /// `r / rows_per_batch`) → `[B·T, D]`.
     fn adaptive_norm(

@@ -11,6 +11,7 @@ static POISON: AtomicBool = AtomicBool::new(false);
 static TENSOR_CORES: AtomicBool = AtomicBool::new(true);
 static CUBLASLT: AtomicBool = AtomicBool::new(true);
 static ATTN_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_CTAS_PER_SM);
+static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
 /// runs its [`reference`](crate::reference) on every device: an A/B switch for model-level
@@ -62,6 +63,18 @@ pub fn set_attention_ctas_per_sm(ctas: usize) {
 /// The attention planner's resident CTAs per multiprocessor (see [`set_attention_ctas_per_sm`]).
 pub fn attention_ctas_per_sm() -> usize {
     ATTN_CTAS_PER_SM.load(Ordering::Relaxed)
+}
+
+/// Sets the fewest keys one tensor-core attention split takes (default
+/// [`ATTN_MIN_KEYS_PER_SPLIT`](crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT)); 0 is taken as 1. An A/B
+/// knob for the planner (`reflex bench --attn-min-keys`), like [`set_attention_ctas_per_sm`].
+pub fn set_attention_min_keys(keys: usize) {
+    ATTN_MIN_KEYS.store(keys.max(1), Ordering::Relaxed);
+}
+
+/// The attention planner's fewest keys per split (see [`set_attention_min_keys`]).
+pub fn attention_min_keys() -> usize {
+    ATTN_MIN_KEYS.load(Ordering::Relaxed)
 }
 
 /// Self-test aid: while on, every output a kernel allocates is filled with NaN before the

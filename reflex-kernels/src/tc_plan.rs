@@ -185,8 +185,10 @@ fn attention_head_dim(head_dim: usize) -> bool {
 pub const ATTN_ROWS: usize = 64;
 /// Keys of one attention tile.
 pub const ATTN_KEYS: usize = 16;
-/// Fewest keys one attention split takes.
-const ATTN_MIN_KEYS_PER_SPLIT: usize = 64;
+/// Fewest keys one attention split takes, by default ([`crate::set_attention_min_keys`] sets
+/// another for an A/B: fewer keys per split fill more multiprocessors at short contexts, for
+/// more partials to combine).
+pub const ATTN_MIN_KEYS_PER_SPLIT: usize = 64;
 /// Attention CTAs resident per multiprocessor: the pipelined kernel's 219 registers × 128 threads
 /// leave room for 2 (3 would need `__launch_bounds__(128, 3)`, which spills 200 bytes). The
 /// split count fills one wave of these slots and never spills into a second one. The default of
@@ -228,7 +230,8 @@ impl TcAttentionPlan {
     /// multiple of 8 up to 256 (the kernel pads it to a multiple of 64), heads that KV heads do
     /// not divide, no keys or queries, or a stride that breaks 16-byte head rows. `slots`: the
     /// CTAs the device holds at once (multiprocessors × [`crate::attention_ctas_per_sm`]); the
-    /// key splits fill at most one wave of them.
+    /// key splits fill at most one wave of them, each of at least `min_keys` keys
+    /// ([`crate::attention_min_keys`]).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         [batch, tq, tk, heads, kv_heads, head_dim]: [usize; 6],
@@ -236,6 +239,7 @@ impl TcAttentionPlan {
         mask: Option<(&'static str, usize)>,
         f16: bool,
         slots: usize,
+        min_keys: usize,
     ) -> Option<Self> {
         let fits = attention_head_dim(head_dim)
             && kv_heads > 0
@@ -249,7 +253,7 @@ impl TcAttentionPlan {
         let base = (tq * group).div_ceil(ATTN_ROWS) * batch * kv_heads;
         // Whole waves only: a split past the resident slots would start a second, mostly idle wave.
         let want = slots / base;
-        let splits = want.clamp(1, (tk / ATTN_MIN_KEYS_PER_SPLIT).max(1));
+        let splits = want.clamp(1, (tk / min_keys.max(1)).max(1));
         let per_split = tk.div_ceil(splits).next_multiple_of(ATTN_KEYS);
         Some(Self {
             batch,
@@ -433,6 +437,7 @@ mod tests {
             Some(("unsigned char", 0)),
             false,
             H100_SMS * ATTN_CTAS_PER_SM,
+            ATTN_MIN_KEYS_PER_SPLIT,
         )
         .unwrap()
     }
@@ -466,7 +471,7 @@ mod tests {
     #[test]
     fn attention_rejects_what_the_kernel_cannot_take() {
         let s = [[64, 64, 64]; 3];
-        let plan = |d: [usize; 6], s| TcAttentionPlan::new(d, s, None, false, 264);
+        let plan = |d: [usize; 6], s| TcAttentionPlan::new(d, s, None, false, 264, ATTN_MIN_KEYS_PER_SPLIT);
         assert!(plan([1, 4, 9, 4, 2, 64], s).is_some());
         assert!(
             plan([1, 4, 9, 4, 2, 72], s).is_some(),

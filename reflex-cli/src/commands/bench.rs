@@ -70,6 +70,11 @@ pub struct BenchArgs {
     /// for the planner; the CPU never runs the kernel.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=16))]
     pub attn_ctas_per_sm: Option<u16>,
+    /// The fewest keys one tensor-core attention key split takes (default 64): fewer fill more
+    /// multiprocessors at short contexts (Pi0 N = 1 runs 8 splits on 132 SMs by default), for
+    /// more partials to combine. An A/B knob for the planner, like `--attn-ctas-per-sm`.
+    #[arg(long, value_parser = clap::value_parser!(u16).range(16..=4096))]
+    pub attn_min_keys: Option<u16>,
     /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
@@ -250,6 +255,8 @@ pub struct BenchReport {
     pub gemm: String,
     /// The attention planner's resident CTAs per multiprocessor (`--attn-ctas-per-sm`).
     pub attn_ctas_per_sm: usize,
+    /// The attention planner's fewest keys per split (`--attn-min-keys`).
+    pub attn_min_keys: usize,
 }
 
 /// Runs the command.
@@ -294,6 +301,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     reflex_kernels::set_cublaslt(!args.no_cublaslt);
     if let Some(n) = args.attn_ctas_per_sm {
         reflex_kernels::set_attention_ctas_per_sm(n.into());
+    }
+    if let Some(n) = args.attn_min_keys {
+        reflex_kernels::set_attention_min_keys(n.into());
     }
     let (setup, model) = match &args.random {
         Some(name) => Setup::random(name, args.weights_seed, &device, args.dtype)?,
@@ -489,6 +499,7 @@ fn go<M: StreamingModel + 'static>(
         tensor_cores: args.device == DeviceArg::Cuda && !args.unfused && !args.no_tensor_cores,
         gemm: crate::stream::gemm_library(),
         attn_ctas_per_sm: reflex_kernels::attention_ctas_per_sm(),
+        attn_min_keys: reflex_kernels::attention_min_keys(),
     })
 }
 

@@ -17,7 +17,9 @@ use cubecl::ir::ElemType;
 use crate::GluActivation;
 use crate::cublas::layout::LtProblem;
 use crate::kernels::attention::AttentionShape;
-use crate::kernels::norm::{LayerNormRows, MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, RowNorm};
+use crate::kernels::norm::{
+    LayerNormRows, MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, ResidualRowNorm, RowNorm,
+};
 use crate::kernels::{
     attention_tc, elementwise, gemm_tc, gemv, merge, pick_vector, poison, precompiled,
 };
@@ -136,6 +138,53 @@ impl FusedOps for CubeBackend {
             tys,
         );
         out
+    }
+
+    fn residual_rms_norm(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        epsilon: f64,
+        unit_offset: bool,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let x = inner_unit(x);
+        let y = inner_unit(y);
+        let w = into_contiguous(weight);
+        let (rows, d, x_stride) = rows_of(&x);
+        let (_, _, y_stride) = rows_of(&y);
+        let vector = pick_vector(
+            x.dtype.size().max(w.dtype.size()),
+            &[
+                d,
+                x_stride,
+                y_stride,
+                offset_elems(&x),
+                offset_elems(&y),
+                offset_elems(&w),
+            ],
+        );
+        let sum = empty_like(&x, vec![rows, d], x.dtype);
+        let out = empty_like(&x, vec![rows, d], x.dtype);
+        let norm = ResidualRowNorm {
+            rows,
+            d,
+            x_stride,
+            y_stride,
+            epsilon: epsilon as f32,
+            mode: if unit_offset { MODE_GEMMA } else { MODE_LLAMA },
+            vector,
+        };
+        let tys = [elem(&x), elem(&w)];
+        norm.launch(
+            &x.client,
+            x.clone().binding(),
+            y.binding(),
+            w.binding(),
+            sum.clone().binding(),
+            out.clone().binding(),
+            tys,
+        );
+        (sum, out)
     }
 
     fn adaptive_norm(
@@ -394,8 +443,10 @@ impl FusedOps for CubeBackend {
         };
         let merged_k = own(merged_k);
         let merged_v = own(merged_v);
-        let ring_k = into_contiguous(ring_k);
-        let ring_v = into_contiguous(ring_v);
+        // The source rows are read where they are (the loop's K/V are views of the packed
+        // QKV output): only the head dim must be unit-strided.
+        let ring_k = inner_unit(ring_k);
+        let ring_v = inner_unit(ring_v);
         let rows = into_contiguous(rows);
         let cos = into_contiguous(cos);
         let sin = into_contiguous(sin);
@@ -403,6 +454,12 @@ impl FusedOps for CubeBackend {
         let (heads, hd) = (d[1], d[2]);
         let plan_rows = rows.meta.shape()[0];
         let half = hd / 2;
+        // Unit axes carry stale strides: any value that divides cleanly.
+        let row_head = |t: &CubeTensor| {
+            let (d, s) = (t.meta.shape(), t.meta.strides());
+            [0, 1].map(|i| if d[i] == 1 { 0 } else { s[i] })
+        };
+        let (ks, vs) = (row_head(&ring_k), row_head(&ring_v));
         let vector = pick_vector(
             merged_k.dtype.size().max(4),
             &[
@@ -411,6 +468,10 @@ impl FusedOps for CubeBackend {
                 offset_elems(&ring_v),
                 offset_elems(&cos),
                 offset_elems(&sin),
+                ks[0],
+                ks[1],
+                vs[0],
+                vs[1],
             ],
         );
         let tys = [elem(&merged_k), elem(&rows)];
@@ -424,6 +485,7 @@ impl FusedOps for CubeBackend {
             cos.binding(),
             sin.binding(),
             [plan_rows, heads, half, dst_start],
+            [ks, vs],
             vector,
             tys,
         );
@@ -621,6 +683,7 @@ fn attention(
             mask_ty,
             q.dtype == DType::F16,
             sms * crate::attention_ctas_per_sm(),
+            crate::attention_min_keys(),
         )
     {
         let out = empty_like(&q, vec![b, tq, h, hd], q.dtype);

@@ -61,13 +61,18 @@ type Callback = unsafe extern "C" fn(*mut c_void, u32, u32, *const c_void);
 type Subscribe = unsafe extern "C" fn(*mut *mut c_void, Callback, *mut c_void) -> i32;
 type Enable = unsafe extern "C" fn(u32, *mut c_void, u32, u32) -> i32;
 type Unsubscribe = unsafe extern "C" fn(*mut c_void) -> i32;
+type Finalize = unsafe extern "C" fn() -> i32;
 
 struct Cupti {
     subscribe: Subscribe,
     enable: Enable,
     unsubscribe: Unsubscribe,
+    finalize: Option<Finalize>,
     _lib: libloading::Library,
 }
+
+/// Set to `0` to keep CUPTI attached after the probe (the A/B of the detach).
+const FINALIZE_ENV: &str = "REFLEX_CUPTI_FINALIZE";
 
 fn cupti() -> Result<&'static Cupti, CublasReason> {
     static CUPTI: OnceLock<Option<Cupti>> = OnceLock::new();
@@ -80,6 +85,7 @@ fn cupti() -> Result<&'static Cupti, CublasReason> {
                     subscribe: *lib.get::<Subscribe>(b"cuptiSubscribe\0").ok()?,
                     enable: *lib.get::<Enable>(b"cuptiEnableCallback\0").ok()?,
                     unsubscribe: *lib.get::<Unsubscribe>(b"cuptiUnsubscribe\0").ok()?,
+                    finalize: lib.get::<Finalize>(b"cuptiFinalize\0").ok().map(|f| *f),
                     _lib: lib,
                 })
             }
@@ -162,6 +168,15 @@ fn probe(client: &Client) -> Result<usize, CublasReason> {
     })();
     // SAFETY: `sub` is a live subscriber; after this no callback runs.
     unsafe { (cupti.unsubscribe)(sub) };
+    // Detach CUPTI from the process: with it attached (subscriber gone or not), the loop's
+    // graph replay measured ~15% slower on an H100 (bench/gpu/RESULTS.md). A later CUPTI call
+    // (another thread's probe, under PROBING) attaches it again.
+    if let Some(finalize) = cupti.finalize
+        && std::env::var(FINALIZE_ENV).map_or(true, |v| v != "0")
+    {
+        // SAFETY: no subscriber of ours is live and no CUPTI call is in flight (PROBING).
+        unsafe { finalize() };
+    }
     result
 }
 

@@ -11,7 +11,7 @@ use cubecl::std::tensor::TensorHandle;
 use cubecl_cpu::CpuRuntime;
 
 use super::attention::AttentionShape;
-use super::norm::{LayerNormRows, MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, RowNorm};
+use super::norm::{LayerNormRows, MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, ResidualRowNorm, RowNorm};
 use super::{elementwise, gemv, merge, pick_vector};
 use crate::GluActivation;
 use crate::oracle::{self, Rng, widen};
@@ -129,6 +129,60 @@ fn row_norms_on_the_cpu_runtime() {
             &want,
             2e-6,
         );
+    }
+}
+
+#[test]
+fn residual_row_norms_on_the_cpu_runtime() {
+    let c = client();
+    let mut rng = Rng::new(12);
+    for (rows, d) in [(5usize, 40usize), (3, 13), (4, 8)] {
+        let x = rng.normals(rows * (d + 3), 2.0);
+        let y = rng.normals(rows * d, 1.0);
+        let w = rng.normals(d, 0.3);
+        // x strided (rows `d + 3` apart), y dense.
+        let xh = upload(&c, &x, &[rows, d + 3]);
+        let yh = upload(&c, &y, &[rows, d]);
+        let x_dense: Vec<f32> = x.chunks(d + 3).flat_map(|r| r[..d].to_vec()).collect();
+        let sum: Vec<f64> = x_dense
+            .iter()
+            .zip(&y)
+            .map(|(a, b)| f64::from(a + b))
+            .collect();
+        for mode in [MODE_GEMMA, MODE_LLAMA] {
+            let (sum_out, out) = (poisoned(&c, &[rows, d]), poisoned(&c, &[rows, d]));
+            let norm = ResidualRowNorm {
+                rows,
+                d,
+                x_stride: d + 3,
+                y_stride: d,
+                epsilon: 1e-6,
+                mode,
+                vector: pick_vector(4, &[d, d + 3]),
+            };
+            norm.launch(
+                &c,
+                view(&xh, rows, d, d + 3, 0),
+                yh.clone().binding(),
+                upload(&c, &w, &[d]).binding(),
+                sum_out.clone().binding(),
+                out.clone().binding(),
+                [F32, F32],
+            );
+            check(
+                &format!("sum mode {mode} {rows}x{d}"),
+                &read(&c, &sum_out),
+                &sum,
+                1e-12,
+            );
+            let want = oracle::rms_norm(&sum, &widen(&w), d, 1e-6, mode == MODE_GEMMA);
+            check(
+                &format!("residual rms mode {mode} {rows}x{d}"),
+                &read(&c, &out),
+                &want,
+                2e-6,
+            );
+        }
     }
 }
 
@@ -358,61 +412,98 @@ fn rope_and_merge_on_the_cpu_runtime() {
         2e-6,
     );
 
-    // Merge: 5 plan rows from a 9-row ring into rows 2..7 of an 8-row merged buffer.
+    // Merge: 5 plan rows from a 9-row ring into rows 2..7 of an 8-row merged buffer; the ring
+    // first contiguous, then K and V as strided views of one packed buffer (as the loop's K/V
+    // columns of the QKV output: [rows, (2 + 2·kvh)·hd], K at column hd·2, V after it).
     let (kvh, ring_rows, merged_rows) = (2usize, 9usize, 8usize);
     let src: Vec<usize> = vec![6, 7, 8, 0, 1];
-    let rk = rng.normals(ring_rows * kvh * hd, 1.0);
-    let rv = rng.normals(ring_rows * kvh * hd, 1.0);
-    let mk0 = rng.normals(merged_rows * kvh * hd, 1.0);
-    let mkh = upload(&c, &mk0, &[merged_rows, kvh, hd]);
-    let mvh = upload(&c, &mk0, &[merged_rows, kvh, hd]);
-    let idx: Vec<u8> = src.iter().flat_map(|r| (*r as i32).to_le_bytes()).collect();
-    let rows = TensorHandle::new_contiguous(
-        vec![src.len()],
-        c.create_from_slice(&idx),
-        ElemType::Int(IntKind::I32),
-    );
-    merge::launch_merge(
-        &c,
-        mkh.clone().binding(),
-        mvh.clone().binding(),
-        upload(&c, &rk, &[ring_rows, kvh, hd]).binding(),
-        upload(&c, &rv, &[ring_rows, kvh, hd]).binding(),
-        rows.binding(),
-        upload(&c, &cos, &[s, half]).binding(),
-        upload(&c, &sin, &[s, half]).binding(),
-        [src.len(), kvh, half, 2],
-        pick_vector(4, &[half]),
-        [F32, ElemType::Int(IntKind::I32)],
-    );
     let row = kvh * hd;
-    let gathered_k: Vec<f64> = src
-        .iter()
-        .flat_map(|&r| widen(&rk[r * row..(r + 1) * row]))
-        .collect();
-    let gathered_v: Vec<f64> = src
-        .iter()
-        .flat_map(|&r| widen(&rv[r * row..(r + 1) * row]))
-        .collect();
-    let got_k = read(&c, &mkh);
-    let got_v = read(&c, &mvh);
-    check(
-        "merge k",
-        &got_k[2 * row..7 * row],
-        &oracle::rope(&gathered_k, &c64, &s64, s, kvh, hd),
-        2e-6,
-    );
-    check("merge v", &got_v[2 * row..7 * row], &gathered_v, 1e-12);
-    assert_eq!(
-        &got_k[..2 * row],
-        &widen(&mk0[..2 * row])[..],
-        "rows before the plan untouched"
-    );
-    assert_eq!(
-        &got_k[7 * row..],
-        &widen(&mk0[7 * row..])[..],
-        "rows after the plan untouched"
-    );
+    let idx: Vec<u8> = src.iter().flat_map(|r| (*r as i32).to_le_bytes()).collect();
+    for packed in [false, true] {
+        let rk = rng.normals(ring_rows * row, 1.0);
+        let rv = rng.normals(ring_rows * row, 1.0);
+        let mk0 = rng.normals(merged_rows * row, 1.0);
+        let mkh = upload(&c, &mk0, &[merged_rows, kvh, hd]);
+        let mvh = upload(&c, &mk0, &[merged_rows, kvh, hd]);
+        let rows = TensorHandle::new_contiguous(
+            vec![src.len()],
+            c.create_from_slice(&idx),
+            ElemType::Int(IntKind::I32),
+        );
+        let (kb, vb, strides) = if packed {
+            let width = 2 * hd + 2 * row;
+            let mut buf = rng.normals(ring_rows * width, 1.0);
+            for r in 0..ring_rows {
+                buf[r * width + 2 * hd..r * width + 2 * hd + row]
+                    .copy_from_slice(&rk[r * row..(r + 1) * row]);
+                buf[r * width + 2 * hd + row..(r + 1) * width]
+                    .copy_from_slice(&rv[r * row..(r + 1) * row]);
+            }
+            let bh = upload(&c, &buf, &[ring_rows, width]);
+            let at = |start: usize| {
+                TensorHandle::new(
+                    bh.handle.clone().offset_start((start * 4) as u64),
+                    vec![ring_rows, kvh, hd],
+                    vec![width, hd, 1],
+                    F32,
+                )
+                .binding()
+            };
+            (at(2 * hd), at(2 * hd + row), [width, hd])
+        } else {
+            (
+                upload(&c, &rk, &[ring_rows, kvh, hd]).binding(),
+                upload(&c, &rv, &[ring_rows, kvh, hd]).binding(),
+                [row, hd],
+            )
+        };
+        merge::launch_merge(
+            &c,
+            mkh.clone().binding(),
+            mvh.clone().binding(),
+            kb,
+            vb,
+            rows.binding(),
+            upload(&c, &cos, &[s, half]).binding(),
+            upload(&c, &sin, &[s, half]).binding(),
+            [src.len(), kvh, half, 2],
+            [strides, strides],
+            pick_vector(4, &[half, strides[0], strides[1]]),
+            [F32, ElemType::Int(IntKind::I32)],
+        );
+        let gathered_k: Vec<f64> = src
+            .iter()
+            .flat_map(|&r| widen(&rk[r * row..(r + 1) * row]))
+            .collect();
+        let gathered_v: Vec<f64> = src
+            .iter()
+            .flat_map(|&r| widen(&rv[r * row..(r + 1) * row]))
+            .collect();
+        let got_k = read(&c, &mkh);
+        let got_v = read(&c, &mvh);
+        check(
+            &format!("merge k (packed {packed})"),
+            &got_k[2 * row..7 * row],
+            &oracle::rope(&gathered_k, &c64, &s64, s, kvh, hd),
+            2e-6,
+        );
+        check(
+            &format!("merge v (packed {packed})"),
+            &got_v[2 * row..7 * row],
+            &gathered_v,
+            1e-12,
+        );
+        assert_eq!(
+            &got_k[..2 * row],
+            &widen(&mk0[..2 * row])[..],
+            "rows before the plan untouched"
+        );
+        assert_eq!(
+            &got_k[7 * row..],
+            &widen(&mk0[7 * row..])[..],
+            "rows after the plan untouched"
+        );
+    }
 }
 
 #[test]

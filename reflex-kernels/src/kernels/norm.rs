@@ -6,6 +6,9 @@
 //! Gemma `(x·r)·(1 + w)` then one cast; Llama `cast(x·r)·cast(w)` in the activation dtype;
 //! adaptive `(x·r)·(1 + scale) + shift` then one cast.
 //!
+//! [`ResidualRowNorm`] fuses the residual add before a Gemma/Llama norm: it writes the rounded
+//! sum `x + y` (the next residual stream) and the normalised sum, in one launch instead of two.
+//!
 //! LayerNorm has its own kernel ([`LayerNormRows`]): it needs two reductions, the mean and then
 //! the variance of `x − mean` (a second pass, not `E[x²] − E[x]²`, which cancels in f32 for rows
 //! whose mean is large against their spread), before the third pass writes the row.
@@ -142,6 +145,129 @@ impl RowNorm {
             (self.x_stride / self.vector) as u32,
             (self.mod_stride / self.vector) as u32,
             self.rows_per_batch.max(1) as u32,
+            self.d as f32,
+            self.epsilon,
+            self.mode,
+            topo.plane,
+            planes,
+            [e, wt],
+        );
+    }
+}
+
+#[cube(launch)]
+#[allow(clippy::too_many_arguments)]
+fn residual_row_norm_kernel<E: Float, W: Float, N: Size>(
+    x: &Tensor<Vector<E, N>>,
+    y: &Tensor<Vector<E, N>>,
+    w: &Tensor<Vector<W, N>>,
+    sum: &mut Tensor<Vector<E, N>>,
+    out: &mut Tensor<Vector<E, N>>,
+    rows: u32,
+    d_vec: u32,
+    x_stride: u32,
+    y_stride: u32,
+    d: f32,
+    eps: f32,
+    #[comptime] mode: u32,
+    #[comptime] plane: usize,
+    #[comptime] planes: usize,
+    #[define(E, W)] _dtypes: [ElemType; 2],
+) {
+    let row = (CUBE_POS_Y * CUBE_COUNT_X + CUBE_POS_X) as usize;
+    if row >= rows as usize {
+        terminate!();
+    }
+    let xb = row * x_stride as usize;
+    let yb = row * y_stride as usize;
+    let obase = row * d_vec as usize;
+    // The sum is rounded to the activation dtype (the residual op's output) before its
+    // statistics, so both outputs equal the two ops run one after the other.
+    let mut acc = Vector::<f32, N>::new(0.0);
+    let mut j = UNIT_POS as usize;
+    while j < d_vec as usize {
+        let t = Vector::<f32, N>::cast_from(x[xb + j]) + Vector::<f32, N>::cast_from(y[yb + j]);
+        let r = Vector::<E, N>::cast_from(t);
+        sum[obase + j] = r;
+        let v = Vector::<f32, N>::cast_from(r);
+        acc += v * v;
+        j += CUBE_DIM as usize;
+    }
+    let total = cube_total(acc.vector_sum(), plane, planes);
+    let r = 1.0f32 / (total / d + eps).sqrt();
+    // Each unit reads back only the sums it wrote itself.
+    let mut j = UNIT_POS as usize;
+    while j < d_vec as usize {
+        let n = Vector::<f32, N>::cast_from(sum[obase + j]) * Vector::new(r);
+        if comptime!(mode == MODE_GEMMA) {
+            let g = Vector::<f32, N>::cast_from(w[j]) + Vector::new(1.0);
+            out[obase + j] = Vector::cast_from(n * g);
+        } else {
+            let nc = Vector::<E, N>::cast_from(n);
+            let wc = Vector::<E, N>::cast_from(w[j]);
+            let prod = Vector::<f32, N>::cast_from(nc) * Vector::<f32, N>::cast_from(wc);
+            out[obase + j] = Vector::cast_from(prod);
+        }
+        j += CUBE_DIM as usize;
+    }
+}
+
+/// A fused residual + row-norm launch: `x`, `y` rows `[rows, d]` at element strides `x_stride`,
+/// `y_stride`; `w` the gain `[d]`; `sum` (`x + y`, rounded) and `out` (its norm) contiguous
+/// `[rows, d]`; [`MODE_GEMMA`] or [`MODE_LLAMA`].
+#[derive(Debug, Clone)]
+pub struct ResidualRowNorm {
+    /// Rows.
+    pub rows: usize,
+    /// Width.
+    pub d: usize,
+    /// Element stride between rows of `x`.
+    pub x_stride: usize,
+    /// Element stride between rows of `y`.
+    pub y_stride: usize,
+    /// Added to the mean square.
+    pub epsilon: f32,
+    /// [`MODE_GEMMA`] or [`MODE_LLAMA`].
+    pub mode: u32,
+    /// Vector width (divides `d` and both strides; see [`super::pick_vector`]).
+    pub vector: usize,
+}
+
+impl ResidualRowNorm {
+    /// Launches the kernel.
+    #[allow(clippy::too_many_arguments)]
+    pub fn launch(
+        &self,
+        client: &Client,
+        x: TensorBinding,
+        y: TensorBinding,
+        w: TensorBinding,
+        sum: TensorBinding,
+        out: TensorBinding,
+        [e, wt]: [ElemType; 2],
+    ) {
+        assert!(
+            self.mode != MODE_ADAPTIVE,
+            "the fused residual norm has no adaptive mode"
+        );
+        let topo = Topology::of(client);
+        let d_vec = self.d / self.vector;
+        let units = topo.units_for(d_vec);
+        let planes = units.div_ceil(topo.plane);
+        residual_row_norm_kernel::launch(
+            client,
+            grid_1d(self.rows),
+            CubeDim::new_1d(units as u32),
+            self.vector,
+            x.into_tensor_arg(),
+            y.into_tensor_arg(),
+            w.into_tensor_arg(),
+            sum.into_tensor_arg(),
+            out.into_tensor_arg(),
+            self.rows as u32,
+            d_vec as u32,
+            (self.x_stride / self.vector) as u32,
+            (self.y_stride / self.vector) as u32,
             self.d as f32,
             self.epsilon,
             self.mode,

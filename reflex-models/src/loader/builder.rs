@@ -177,11 +177,11 @@ impl<'s> LoadSession<'s> {
 
     /// The torch-layout `tensor` as the module stores it: a 2-D matrix transposed when
     /// `transpose_2d`: a strided view on the CPU, copied once to row-major on a kernel device
-    /// (`reflex_kernels::row_major_weight`), where the tensor-core GEMM would otherwise copy the
+    /// (`reflex_kernels::row_major`), where the tensor-core GEMM would otherwise copy the
     /// view on every call.
     fn layout<const D: usize>(tensor: Tensor<D>, transpose_2d: bool) -> Tensor<D> {
         if transpose_2d && D == 2 {
-            reflex_kernels::row_major_weight(tensor.swap_dims(0, 1))
+            reflex_kernels::row_major(tensor.swap_dims(0, 1))
         } else {
             tensor
         }

@@ -212,6 +212,34 @@ impl DecoderNorm {
     }
 }
 
+impl DecoderNorm {
+    /// The (gated) residual `x + y·gate` and this norm of the sum: (the sum, the normed sum, the
+    /// norm's gate). A plain RMSNorm with f32 statistics after an ungated residual runs as one
+    /// fused kernel on CUDA ([`reflex_kernels::residual_rms_norm`]); everything else as the two
+    /// ops. Bitwise the two ops on CPU.
+    ///
+    /// # Shapes
+    /// - `x`, `y`: `[T, d]`; `gate`: `[1, d]`; `cond`: `[1, cond_dim]` (adaptive only)
+    pub fn forward_residual(
+        &self,
+        x: Tensor<2>,
+        y: Tensor<2>,
+        gate: Option<Tensor<2>>,
+        cond: Option<&Tensor<2>>,
+    ) -> crate::Result<(Tensor<2>, Tensor<2>, Option<Tensor<2>>)> {
+        if let (DecoderNormKind::Rms(n), None, NormStatistics::F32) =
+            (&self.kind, &gate, self.statistics)
+        {
+            let (sum, h) =
+                reflex_kernels::residual_rms_norm(x, y, n.weight.val(), n.epsilon, n.unit_offset)?;
+            return Ok((sum, h, None));
+        }
+        let sum = gated_residual(x, y, gate)?;
+        let (h, g) = self.forward(sum.clone(), cond)?;
+        Ok((sum, h, g))
+    }
+}
+
 /// The shape check of the activation-dtype path (the f32 path's kernels check their own).
 fn check_width(what: &str, x: &Tensor<2>, d: usize) -> crate::Result<()> {
     let dims = x.dims();
@@ -503,8 +531,14 @@ impl DecoderLayer {
         cond: Option<&Tensor<2>>,
     ) -> crate::Result<Projected> {
         let (h, gate) = self.input_layernorm.forward(x.clone(), cond)?;
+        Ok(self.project(h, gate))
+    }
+
+    /// [`DecoderLayer::pre_attention`] of an input already through the input norm (`h` and its
+    /// gate, as [`DecoderLayer::post_attention_into`] hands them on).
+    pub fn project(&self, h: Tensor<2>, gate: Option<Tensor<2>>) -> Projected {
         let (q, k, v) = self.self_attn.qkv::<2, 3>(h);
-        Ok(Projected { q, k, v, gate })
+        Projected { q, k, v, gate }
     }
 
     /// The second half: output projection and (gated) residual, then norm, MLP and residual.
@@ -519,9 +553,36 @@ impl DecoderLayer {
         gate: Option<Tensor<2>>,
         cond: Option<&Tensor<2>>,
     ) -> crate::Result<Tensor<2>> {
-        let x = gated_residual(x, self.self_attn.out::<3, 2>(attn), gate)?;
-        let (h, gate) = self.post_attention_layernorm.forward(x.clone(), cond)?;
+        let (x, h, gate) = self.post_attention_layernorm.forward_residual(
+            x,
+            self.self_attn.out::<3, 2>(attn),
+            gate,
+            cond,
+        )?;
         Ok(gated_residual(x, self.mlp.forward(h)?, gate)?)
+    }
+
+    /// [`DecoderLayer::post_attention`] with the next norm (the next layer's input norm, or the
+    /// stack's final norm) applied to the output in the same step: (the output, the normed
+    /// output, that norm's gate), so the last residual and the next norm can fuse.
+    ///
+    /// # Shapes
+    /// - as [`DecoderLayer::post_attention`]; the normed output `[T, d_model]`
+    pub fn post_attention_into(
+        &self,
+        x: Tensor<2>,
+        attn: Tensor<3>,
+        gate: Option<Tensor<2>>,
+        cond: Option<&Tensor<2>>,
+        next: &DecoderNorm,
+    ) -> crate::Result<(Tensor<2>, Tensor<2>, Option<Tensor<2>>)> {
+        let (x, h, gate) = self.post_attention_layernorm.forward_residual(
+            x,
+            self.self_attn.out::<3, 2>(attn),
+            gate,
+            cond,
+        )?;
+        next.forward_residual(x, self.mlp.forward(h)?, gate, cond)
     }
 }
 

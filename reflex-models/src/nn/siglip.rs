@@ -74,7 +74,9 @@ impl SiglipEmbeddings {
     pub fn forward(&self, images: Tensor<4>) -> Tensor<3> {
         let x = self.patch_embedding.forward(images); // [B, W, n, n]
         let [b, w, gh, gw] = x.dims();
-        let x = x.reshape([b, w, gh * gw]).swap_dims(1, 2);
+        // Row-major before the residual stream starts: the in-place adds that follow would
+        // otherwise keep the transposed layout through every layer.
+        let x = reflex_kernels::row_major(x.reshape([b, w, gh * gw]).swap_dims(1, 2));
         let pos = self.position_embedding.weight.val().narrow(0, 0, gh * gw);
         x + pos.unsqueeze_dim::<3>(0)
     }

@@ -478,15 +478,29 @@ impl PiModel {
         let Suffix { embs, cond } = self.embed_suffix_timed(x_t, c.time.clone(), state)?;
         let (cos, sin) = (&c.cos, &c.sin);
         let expert = &self.paligemma_with_expert.gemma_expert;
+        let layers = &expert.layers;
         let mut x = embs;
-        for (l, layer) in expert.layers.iter().enumerate() {
-            let p = layer.pre_attention(&x, cond.as_ref())?;
+        // Each layer's last residual runs with the next norm (fused on CUDA), so the next layer
+        // starts from its normed input.
+        let mut normed: Option<(Tensor<2>, Option<Tensor<2>>)> = None;
+        for (l, layer) in layers.iter().enumerate() {
+            let p = match normed.take() {
+                Some((h, gate)) => layer.project(h, gate),
+                None => layer.pre_attention(&x, cond.as_ref())?,
+            };
             let q = rope(p.q, cos, sin)?;
-            let k = rope(p.k, cos, sin)?;
-            let a = attend.attend(l, q, k, p.v)?;
-            x = layer.post_attention(x, a, p.gate, cond.as_ref())?;
+            let a = attend.attend_unrotated(l, q, p.k, p.v, cos, sin)?;
+            let next = layers
+                .get(l + 1)
+                .map_or(&expert.norm, |n| &n.input_layernorm);
+            let (out, h, gate) = layer.post_attention_into(x, a, p.gate, cond.as_ref(), next)?;
+            x = out;
+            normed = Some((h, gate));
         }
-        let (h, _) = expert.norm.forward(x, cond.as_ref())?;
+        let h = match normed {
+            Some((h, _)) => h,
+            None => expert.norm.forward(x, cond.as_ref())?.0,
+        };
         let chunk = self.config.arch.chunk_size;
         let s = h.dims()[0];
         Ok(self
@@ -523,6 +537,22 @@ pub trait SuffixAttention {
         k: Tensor<3>,
         v: Tensor<3>,
     ) -> Result<Tensor<3>>;
+
+    /// [`SuffixAttention::attend`] with keys not yet rotated (`cos`/`sin` `[S, hd/2]` f32 at the
+    /// suffix positions): rotates them, then attends. An implementation that stores the keys
+    /// may rotate them in the same copy instead (the streaming cache on CUDA).
+    fn attend_unrotated(
+        &mut self,
+        layer: usize,
+        q: Tensor<3>,
+        k: Tensor<3>,
+        v: Tensor<3>,
+        cos: &Tensor<2>,
+        sin: &Tensor<2>,
+    ) -> Result<Tensor<3>> {
+        let k = rope(k, cos, sin)?;
+        self.attend(layer, q, k, v)
+    }
 }
 
 /// The reference [`SuffixAttention`]: keys and values `cat(context, suffix)` per layer, under

@@ -3,7 +3,7 @@
 //! (reflex-cache cannot depend on reflex-kernels).
 
 use burn::prelude::*;
-use reflex_cache::{GatherError, KvCache, MergedContext, WindowGather};
+use reflex_cache::{DynamicRowsPlan, GatherError, KvCache, MergedContext, WindowGather};
 use reflex_kernels::{GatherPlan, is_kernel_device, merge_gather};
 
 /// [`WindowGather`] by [`merge_gather`].
@@ -42,6 +42,36 @@ pub(super) fn merge(cache: &mut KvCache) -> Result<MergedContext, reflex_cache::
     } else {
         cache.merge()
     }
+}
+
+/// The plan of the denoising loop's fused `D` writes (rows `start..start + rows`, keys rotated
+/// at `cos`/`sin` as they are copied) where the merge runs on kernels; `None` elsewhere, or where
+/// the rows do not fit `D` (the loop then rotates and writes the keys op by op, as before).
+pub(super) fn dynamic_plan(
+    cache: &KvCache,
+    start: usize,
+    cos: &Tensor<2>,
+    sin: &Tensor<2>,
+) -> Option<DynamicRowsPlan<GatherPlan>> {
+    if !(reflex_kernels::fused_enabled() && is_kernel_device(cache.device())) {
+        return None;
+    }
+    let rows = cos.dims()[0];
+    cache
+        .dynamic_rows_plan(&KernelGather, start, rows, cos.clone(), sin.clone())
+        .ok()
+}
+
+/// One layer's fused `D` write by [`dynamic_plan`]'s plan: `k` (not rotated) and `v`
+/// `[rows, kv_heads, head_dim]`, views allowed.
+pub(super) fn write_dynamic(
+    cache: &mut KvCache,
+    plan: &DynamicRowsPlan<GatherPlan>,
+    layer: usize,
+    k: Tensor<3>,
+    v: Tensor<3>,
+) -> Result<(), reflex_cache::CacheError> {
+    cache.write_dynamic_rows_with(&KernelGather, plan, layer, k, v)
 }
 
 #[cfg(test)]

@@ -7,14 +7,16 @@ use std::time::{Duration, Instant};
 use burn::prelude::*;
 use reflex_cache::positions::encode_positions;
 use reflex_cache::{
-    CacheLayout, HistoryPolicy, KvCache, KvShape, Mask, MaskBuilder, MergedContext, Regions,
-    mask_tensor,
+    CacheLayout, DynamicRowsPlan, HistoryPolicy, KvCache, KvShape, Mask, MaskBuilder,
+    MergedContext, Regions, mask_tensor,
 };
+use reflex_kernels::GatherPlan;
 
 use super::captured::{CapturedLoop, LoopFn, LoopInputs, LoopKey};
 use super::captured_encode::{CapturedEncode, EncodeFn, EncodeInputs, EncodeKey};
 use super::encode::{Encoded, Older, Prefix, encode_frame, encode_prefix, encode_window};
 use super::error::StreamError;
+use super::gather::{dynamic_plan, write_dynamic};
 use super::report::{ActTiming, Chunk, MemoryReport, Observed, PolicyStats};
 use super::window::{Frame, StoredFrame, causal_drift};
 use super::{ModelGeometry, Strategy, StreamConfig, StreamingModel};
@@ -670,7 +672,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         let head_time = t_head.elapsed();
         let plain = |x| {
             let t = Instant::now();
-            let plan = LoopPlan::new(model, &self.layout, merged, self.steps)?;
+            let plan = LoopPlan::new(model, &self.state, &self.layout, merged, self.steps)?;
             let plan_time = t.elapsed();
             chunk_loop(
                 model,
@@ -712,7 +714,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         // Second chunk of this key: record, then replay for this chunk's actions.
         let inputs = Arc::new(Mutex::new(LoopInputs::copy_of(&x, state)));
         // Made here, outside the recording: the graph reads these buffers, it does not upload them.
-        let plan = LoopPlan::new(model, &self.layout, merged, self.steps)?;
+        let plan = LoopPlan::new(model, &self.state, &self.layout, merged, self.steps)?;
         let run: LoopFn = {
             let (model, shared, inputs) = (
                 Arc::clone(&self.model),
@@ -825,6 +827,7 @@ fn chunk_loop<M: StreamingModel>(
         mask: plan.mask.clone(),
         head_rows: head,
         write: true,
+        dynamic: plan.dynamic.as_ref(),
     };
     let mut x = x;
     for (k, constants) in plan.steps.iter().enumerate() {
@@ -839,18 +842,21 @@ fn chunk_loop<M: StreamingModel>(
 
 /// What every chunk with one merged layout and step count reads besides the cache, `x` and the
 /// state: the expert's mask, the Euler step, every step's constants (time embedding, RoPE
-/// cos/sin) and the model's per-chunk constants (SmolVLA's cross mask). Made before the loop,
-/// so a recorded loop reads device buffers made outside it.
+/// cos/sin) and the model's per-chunk constants (SmolVLA's cross mask), and the plan of the
+/// fused `D` writes on kernel devices (every step writes the same rows at the same positions).
+/// Made before the loop, so a recorded loop reads device buffers made outside it.
 struct LoopPlan<M: StreamingModel> {
     mask: Tensor<4, Bool>,
     dt: f32,
     steps: Vec<StepConstants>,
     chunk: M::ChunkConstants,
+    dynamic: Option<DynamicRowsPlan<GatherPlan>>,
 }
 
 impl<M: StreamingModel> LoopPlan<M> {
     fn new(
         model: &M,
+        shared: &Mutex<State>,
         layout: &CacheLayout,
         merged: &MergedContext,
         steps: usize,
@@ -869,11 +875,15 @@ impl<M: StreamingModel> LoopPlan<M> {
             .collect::<crate::Result<Vec<_>>>()?;
         let rows = merged.context_len() + head;
         let chunk = model.chunk_constants(&merged.key_valid()[..rows])?;
+        let dynamic = steps
+            .first()
+            .and_then(|c| dynamic_plan(&lock(shared).cache, head, &c.cos, &c.sin));
         Ok(Self {
             mask,
             dt,
             steps,
             chunk,
+            dynamic,
         })
     }
 }
@@ -917,15 +927,57 @@ fn expert_mask<M: StreamingModel>(
 
 /// The [`SuffixAttention`] of the streaming cache: writes the expert's rotated K/V into `D`'s
 /// rows after the head rows (unless `write` is off: NaiveCache's later steps), then attends the
-/// merged active rows. The state lock is held only for the write and for taking the views.
+/// merged active rows. The state lock is held only for the write and for taking the views. With
+/// a `dynamic` plan, keys given unrotated are rotated in the write's copy (one kernel).
 struct MergedAttention<'a> {
     state: &'a Mutex<State>,
     mask: Tensor<4, Bool>,
     head_rows: usize,
     write: bool,
+    dynamic: Option<&'a DynamicRowsPlan<GatherPlan>>,
+}
+
+impl MergedAttention<'_> {
+    fn attend_merged(
+        &self,
+        q: Tensor<3>,
+        mk: Tensor<3>,
+        mv: Tensor<3>,
+    ) -> crate::Result<Tensor<3>> {
+        Ok(reflex_kernels::dynamic_attention(
+            q.unsqueeze_dim(0),
+            mk.unsqueeze_dim(0),
+            mv.unsqueeze_dim(0),
+            Some(&self.mask),
+        )?
+        .squeeze_dim::<3>(0))
+    }
 }
 
 impl SuffixAttention for MergedAttention<'_> {
+    fn attend_unrotated(
+        &mut self,
+        layer: usize,
+        q: Tensor<3>,
+        k: Tensor<3>,
+        v: Tensor<3>,
+        cos: &Tensor<2>,
+        sin: &Tensor<2>,
+    ) -> crate::Result<Tensor<3>> {
+        let Some(plan) = self.dynamic.filter(|p| p.rows() == k.dims()[0]) else {
+            let k = reflex_kernels::rope(k, cos, sin)?;
+            return self.attend(layer, q, k, v);
+        };
+        let (mk, mv) = {
+            let mut st = lock(self.state);
+            if self.write {
+                write_dynamic(&mut st.cache, plan, layer, k, v)?;
+            }
+            st.cache.merged_kv(layer)?
+        };
+        self.attend_merged(q, mk, mv)
+    }
+
     fn attend(
         &mut self,
         layer: usize,
@@ -944,12 +996,6 @@ impl SuffixAttention for MergedAttention<'_> {
             }
             st.cache.merged_kv(layer)?
         };
-        Ok(reflex_kernels::dynamic_attention(
-            q.unsqueeze_dim(0),
-            mk.unsqueeze_dim(0),
-            mv.unsqueeze_dim(0),
-            Some(&self.mask),
-        )?
-        .squeeze_dim::<3>(0))
+        self.attend_merged(q, mk, mv)
     }
 }
