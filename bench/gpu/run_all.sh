@@ -36,7 +36,8 @@
 #                     pi0_nocublas (every projection on the tensor-core GEMM, not cuBLASLt) and pi0_ctas3
 #                     (N=10 with the attention planner set for 3 resident CTAs per SM), pi0_n1_mk32 /
 #                     pi0_n1_mk16 (N=1 with attention key splits of at least 32 / 16 keys), pi0_n1_cupti
-#                     (N=1 with CUPTI left attached after the cuBLASLt stream probe)
+#                     (N=1 with CUPTI left attached after the cuBLASLt stream probe), pi0_n1_lt1 /
+#                     pi0_lt1 (every projection on cuBLASLt, the expert's 50-51 rows included)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
@@ -266,7 +267,11 @@ stage_reflex() {
             # pi0_n1 with CUPTI left attached after cuBLASLt's stream probe (default: detached
             # with cuptiFinalize): the detach's A/B.
             pi0_n1_cupti) want=$T_PI0_N1; envs="REFLEX_CUPTI_FINALIZE=0"; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti)"; continue ;;
+            # pi0_n1 / pi0 with every projection on cuBLASLt, the expert's 50-51 rows included
+            # (default: from 65 rows): the row rule's A/B.
+            pi0_n1_lt1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 1" ;;
+            pi0_lt1) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --cublaslt-min-rows 1" ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi

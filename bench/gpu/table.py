@@ -50,6 +50,8 @@ WORKLOADS = [
     ("pi0_n1_cupti", "Pi0 N=1 (CUPTI left attached after the stream probe)"),
     ("pi0_n1_mk32", "Pi0 N=1 (attention splits of >= 32 keys)"),
     ("pi0_n1_mk16", "Pi0 N=1 (attention splits of >= 16 keys)"),
+    ("pi0_n1_lt1", "Pi0 N=1 (cuBLASLt for every projection)"),
+    ("pi0_n10_lt1", "Pi0 N=10 (cuBLASLt for every projection)"),
 ]
 MAIN = ("pi0_n1", "pi0_n10", "pi05_n1", "smolvla_n1")
 REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, for the notes)
@@ -64,9 +66,11 @@ REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, fo
     "pi0_n1_cupti": "pi0_n1_cupti",
     "pi0_n1_mk32": "pi0_n1_mk32",
     "pi0_n1_mk16": "pi0_n1_mk16",
+    "pi0_n1_lt1": "pi0_n1_lt1",
+    "pi0_lt1": "pi0_n10_lt1",
 }
 OPTIONAL_RUNS = ("pi0_n1", "pi0_f32", "pi0_nocapture", "pi0_n1_nocublas", "pi0_nocublas",
-                 "pi0_n1_cupti", "pi0_n1_mk32", "pi0_n1_mk16")
+                 "pi0_n1_cupti", "pi0_n1_mk32", "pi0_n1_mk16", "pi0_n1_lt1", "pi0_lt1")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -74,7 +74,7 @@ pub(crate) fn gemm_library() -> String {
     match reflex_kernels::cublaslt_status() {
         reflex_kernels::CublasStatus::Active => format!(
             "cublaslt from {} rows, tensor-core below",
-            reflex_kernels::CUBLASLT_MIN_ROWS
+            reflex_kernels::cublaslt_min_rows()
         ),
         reflex_kernels::CublasStatus::Off => "tensor-core (cuBLASLt off)".into(),
         reflex_kernels::CublasStatus::Untried => "untried".into(),

@@ -79,7 +79,8 @@ pub fn matmul(
     Ok(x.matmul(w))
 }
 
-/// Fewest rows [`linear`] hands to cuBLASLt (with [`crate::set_cublaslt`] on). Below, the
+/// Fewest rows [`linear`] hands to cuBLASLt by default (with [`crate::set_cublaslt`] on;
+/// [`crate::set_cublaslt_min_rows`] sets another). Below, the
 /// tensor-core GEMM's 64-row split-K tile runs: on the expert's 50-51 rows it was the faster one,
 /// Pi0 N=1's 10-step loop 10.82 ms against 12.38 ms with cuBLASLt, while cuBLASLt made the frame
 /// encode 2.2× faster (H100, 2026-12-13, same machine; bench/gpu/RESULTS.md §0000).
@@ -88,7 +89,7 @@ pub const CUBLASLT_MIN_ROWS: usize = 65;
 /// `lin.forward(x)`, the models' every projection.
 ///
 /// CUDA (fused kernels and [`crate::set_tensor_cores`] on, bf16/f16, `K` and `N`
-/// multiples of 8): cuBLASLt for [`CUBLASLT_MIN_ROWS`] rows or more where it loads, else the
+/// multiples of 8): cuBLASLt for [`crate::cublaslt_min_rows`] rows or more where it loads, else the
 /// tensor-core GEMM, the bias fused either way, `x`'s leading dims flattened to rows. Elsewhere: `lin.forward(x)`, so CPU results are bitwise burn's.
 ///
 /// # Shapes
@@ -106,7 +107,7 @@ pub fn linear<const R: usize>(lin: &Linear, x: Tensor<R>) -> Tensor<R> {
             let k = dims[R - 1];
             let rows = dims[..R - 1].iter().product::<usize>();
             let n = w.dims()[1];
-            let cublas = crate::switch::cublaslt_enabled() && rows >= CUBLASLT_MIN_ROWS;
+            let cublas = crate::switch::cublaslt_enabled() && rows >= crate::cublaslt_min_rows();
             let y = crate::cube::linear(x.reshape([rows, k]), w, bias, cublas);
             let mut out = dims;
             out[R - 1] = n;

@@ -22,6 +22,7 @@
 //! | function | CUDA | reference (CPU, bitwise as before) |
 //! |---|---|---|
 //! | [`rms_norm`] | FlashNorm: one cube per row, f32 sum of squares (plane sum + shared memory), second read from L1, Gemma `(1+w)` or Llama `w` gain | reflex-norm `RmsNorm` |
+//! | [`residual_rms_norm`] | the residual add and FlashNorm in one cube per row: the sum rounded to the activation dtype and written (the next residual stream), its statistics, then the normed sum | `gated_residual` then `rms_norm` |
 //! | [`adaptive_norm`] | the same kernel with `(1+scale)·…+shift` rows, read in place from the modulation buffer | reflex-norm `AdaptiveRmsNorm` body |
 //! | [`fused_adaptive_norm`] | FusedAdaLN: a split-K GEMV for `cond·W+b` (f32 accumulation) + the adaptive norm reading its output, gate returned as a view | `AdaptiveRmsNorm::forward` |
 //! | [`layer_norm`], [`layer_norm_module`] | one cube per row: the f32 mean, then the variance of `x − mean` (second read from L1), then `(x − mean)·rsqrt(var + eps)·γ + β`, one rounding | `(x_f32 − mean)·…` as burn ops (f32 statistics, two passes); `layer_norm_module`: the module's own `forward` |
@@ -30,7 +31,7 @@
 //! | [`PackedGateUp`], [`glu`] | gate/up packed, one GEMM ([`linear`]), one elementwise `act(gate)·up` kernel over the two column halves (GeGLU tanh / SwiGLU) | reflex-models' `GatedMlp` |
 //! | [`gated_residual`] | one elementwise kernel `x + y·gate`, gate one row per batch or one for all | reflex-models' `gated_residual` |
 //! | [`rope`] | rotate-half RoPE in one kernel, reading strided head views | reflex-cache `apply_rotate_half` |
-//! | [`merge_gather`] | ring rows → merged buffer in logical order, keys rotated, values copied, in place, one kernel per layer for K and V | reflex-cache's merge (slice, rotate, `slice_assign` per run) |
+//! | [`merge_gather`] | ring rows → merged buffer in logical order, keys rotated, values copied, in place, one kernel per layer for K and V; the source rows may be strided views (the denoising loop writes `D` this way from the packed QKV output, keys rotated in the copy) | reflex-cache's merge (slice, rotate, `slice_assign` per run) |
 //! | [`linear`] | bf16/f16: cuBLASLt from [`CUBLASLT_MIN_ROWS`] rows up where `libcublasLt` and CUPTI load (enqueued on cubecl's own stream, found by a CUPTI callback around one probe launch, so it orders with burn's kernels and records into CUDA graphs; [`cublaslt_status`] says which ran and why), else the tensor-core GEMM (hand-written CUDA C++ `kernels/gemm_tc.cu` compiled by NVRTC through cubecl: mma.sync m16n8k16, ldmatrix, a 3-stage cp.async pipeline, swizzled shared memory; split-K plus a reduce kernel when the output tiles do not cover the device; bias fused before the one rounding); burn's `Linear` otherwise | burn's `Linear` |
 //! | [`matmul`] | `x·w` with an explicit [`GemmStrategy`]: the tensor-core GEMM, burn's autotuned matmul or cubek's default strategy, for the GEMM A/B of `kernel-bench` | `x.matmul(w)` |
 //! | [`dynamic_attention`] | bf16/f16: tensor-core flash decoding (`kernels/attention_tc.cu`: a KV head's (token, head) rows as one mma problem, 64 rows × one key split per CTA, f32 online softmax, head dims padded to a multiple of 64); f32: FFMA flash decoding, one cube per (key split, query token, KV head), one plane per query head; a combine kernel over splits | reflex-models' `attention` |
@@ -121,7 +122,7 @@ pub use profiler::{ProfilerRange, profiler_range};
 pub use residual::gated_residual;
 pub use rope::rope;
 pub use switch::{
-    attention_ctas_per_sm, attention_min_keys, cublaslt_enabled, fused_enabled, is_kernel_device,
-    poison_outputs, set_attention_ctas_per_sm, set_attention_min_keys, set_cublaslt, set_fused,
-    set_tensor_cores, tensor_cores_enabled,
+    attention_ctas_per_sm, attention_min_keys, cublaslt_enabled, cublaslt_min_rows, fused_enabled,
+    is_kernel_device, poison_outputs, set_attention_ctas_per_sm, set_attention_min_keys,
+    set_cublaslt, set_cublaslt_min_rows, set_fused, set_tensor_cores, tensor_cores_enabled,
 };

@@ -11,6 +11,7 @@ static POISON: AtomicBool = AtomicBool::new(false);
 static TENSOR_CORES: AtomicBool = AtomicBool::new(true);
 static CUBLASLT: AtomicBool = AtomicBool::new(true);
 static ATTN_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_CTAS_PER_SM);
+static CUBLASLT_MIN_ROWS: AtomicUsize = AtomicUsize::new(crate::CUBLASLT_MIN_ROWS);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
@@ -50,6 +51,18 @@ pub fn set_cublaslt(enabled: bool) {
 /// Whether cuBLASLt may run (see [`set_cublaslt`]).
 pub fn cublaslt_enabled() -> bool {
     CUBLASLT.load(Ordering::Relaxed)
+}
+
+/// Sets the fewest rows [`crate::linear`] hands to cuBLASLt (default
+/// [`CUBLASLT_MIN_ROWS`](crate::CUBLASLT_MIN_ROWS)); 0 is taken as 1, i.e. every projection. An
+/// A/B knob (`reflex bench --cublaslt-min-rows`).
+pub fn set_cublaslt_min_rows(rows: usize) {
+    CUBLASLT_MIN_ROWS.store(rows.max(1), Ordering::Relaxed);
+}
+
+/// The fewest rows that run cuBLASLt (see [`set_cublaslt_min_rows`]).
+pub fn cublaslt_min_rows() -> usize {
+    CUBLASLT_MIN_ROWS.load(Ordering::Relaxed)
 }
 
 /// Sets how many tensor-core attention CTAs the split planner counts as resident per

@@ -471,7 +471,9 @@ mod tests {
     #[test]
     fn attention_rejects_what_the_kernel_cannot_take() {
         let s = [[64, 64, 64]; 3];
-        let plan = |d: [usize; 6], s| TcAttentionPlan::new(d, s, None, false, 264, ATTN_MIN_KEYS_PER_SPLIT);
+        let plan = |d: [usize; 6], s| {
+            TcAttentionPlan::new(d, s, None, false, 264, ATTN_MIN_KEYS_PER_SPLIT)
+        };
         assert!(plan([1, 4, 9, 4, 2, 64], s).is_some());
         assert!(
             plan([1, 4, 9, 4, 2, 72], s).is_some(),

@@ -65,6 +65,10 @@ pub struct BenchArgs {
     /// A/B.
     #[arg(long)]
     pub no_cublaslt: bool,
+    /// The fewest rows a projection needs to run cuBLASLt (default `CUBLASLT_MIN_ROWS`, 65: the
+    /// expert's 50-51 rows on the tensor-core GEMM); 1 sends every projection to cuBLASLt.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    pub cublaslt_min_rows: Option<u32>,
     /// Resident tensor-core attention CTAs per multiprocessor that the attention's key-split
     /// planner fills one wave of (default: what the kernel's registers allow, 2). An A/B knob
     /// for the planner; the CPU never runs the kernel.
@@ -299,6 +303,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     reflex_kernels::set_fused(!args.unfused);
     reflex_kernels::set_tensor_cores(!args.no_tensor_cores);
     reflex_kernels::set_cublaslt(!args.no_cublaslt);
+    if let Some(n) = args.cublaslt_min_rows {
+        reflex_kernels::set_cublaslt_min_rows(n as usize);
+    }
     if let Some(n) = args.attn_ctas_per_sm {
         reflex_kernels::set_attention_ctas_per_sm(n.into());
     }

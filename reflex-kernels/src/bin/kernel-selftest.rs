@@ -1034,7 +1034,7 @@ fn main() {
 /// The kernel name a `linear` check of `rows` rows records: which GEMM actually ran it.
 fn gemm_group(cublas: bool, rows: usize) -> &'static str {
     match (cublas, reflex_kernels::cublaslt_status()) {
-        (true, _) if rows < reflex_kernels::CUBLASLT_MIN_ROWS => "linear tensor-core (few rows)",
+        (true, _) if rows < reflex_kernels::cublaslt_min_rows() => "linear tensor-core (few rows)",
         (true, reflex_kernels::CublasStatus::Active) => "linear cublaslt",
         (true, _) => "linear (cuBLASLt did not run: tensor-core)",
         (false, _) => "linear tensor-core",

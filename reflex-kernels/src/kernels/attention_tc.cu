@@ -235,11 +235,13 @@ extern "C" __global__ void __launch_bounds__(256)
     const size_t prow = quad / (HD / 4);
     const u32 d = (u32)(quad % (HD / 4)) * 4;
     const float* ml = part + (size_t)SPLITS * bkhs * ROWS * HD;
+    // Unrolled so that a thread's loads of several splits are in flight at once: one split at a
+    // time, the combine took 4.4 µs for 8 splits on an H100 (load latency, not bandwidth).
     float mmax = START_MAX;
-#pragma unroll 1
+#pragma unroll 8
     for (int s = 0; s < SPLITS; ++s) mmax = fmaxf(mmax, ml[((size_t)s * bkhs * ROWS + prow) * 2]);
     float sum = 0.f, a0 = 0.f, a1 = 0.f, a2 = 0.f, a3 = 0.f;
-#pragma unroll 1
+#pragma unroll 8
     for (int s = 0; s < SPLITS; ++s) {
         const size_t r = (size_t)s * bkhs * ROWS + prow;
         const float w = __expf(ml[r * 2] - mmax);
