@@ -47,6 +47,8 @@
 #   PROFILE_RUNS="pi0_n1 pi0"  T_PROFILE=240   the profile stage (runs as in REFLEX_RUNS, short)
 #   T_SELFTEST_FULL=180   reflex selftest of full-size PI0 (the selftest stage)
 #   T_SELFTEST=120   reflex selftest of the tiny models (the selftest stage)
+#   SELFTEST_ARGS=""   extra flags for both selftests, e.g. "--dtypes bf16" (on an H200,
+#                     2026-12-13, tiny-pi0's f32 run did not finish in 120 s; bench/gpu/RESULTS.md)
 #   T_KSELFTEST=240 T_KBENCH=300 T_KTORCH=90 KBENCH_ARGS="" KSELFTEST_ARGS="--quick"   the kernels stage (0: skip a step;
 #                     first-use compilation through NVRTC is most of it: --quick took over 110 s)
 #   COMPILE_CACHE=0   1: write ./cubecl.toml ([compilation] cache = true, if there is none), cubecl's
@@ -87,6 +89,7 @@ LEROBOT_SPLIT=${LEROBOT_SPLIT:-10}
 T_LEROBOT=${T_LEROBOT:-180}
 LEROBOT_COMPILE_S=${LEROBOT_COMPILE_S:-240}
 T_SELFTEST=${T_SELFTEST:-120}
+SELFTEST_ARGS=${SELFTEST_ARGS:-}
 PROFILE_RUNS=${PROFILE_RUNS:-"pi0_n1 pi0"}
 T_PROFILE=${T_PROFILE:-240}
 T_KSELFTEST=${T_KSELFTEST:-240}
@@ -293,13 +296,15 @@ stage_selftest() {
     if [ ! -x "$BIN/reflex" ]; then skip selftest_tiny "no $BIN/reflex"; return 0; fi
     t=$(allot "$T_SELFTEST")
     if [ "$t" = 0 ]; then skip selftest_tiny budget; else
+        # shellcheck disable=SC2086 # SELFTEST_ARGS is a list of flags
         step selftest_tiny "$t" "$BIN/reflex" selftest --device cuda \
-            --archs tiny-pi0,tiny-pi05,tiny-smolvla --json "$OUT/selftest_tiny.json"
+            --archs tiny-pi0,tiny-pi05,tiny-smolvla $SELFTEST_ARGS --json "$OUT/selftest_tiny.json"
     fi
     t=$(allot "$T_SELFTEST_FULL")
     if [ "$t" = 0 ]; then skip selftest_pi0 budget; else
+        # shellcheck disable=SC2086
         step selftest_pi0 "$t" "$BIN/reflex" selftest --device cuda --archs pi0 \
-            --text-tokens 48 --json "$OUT/selftest_pi0.json"
+            --text-tokens 48 $SELFTEST_ARGS --json "$OUT/selftest_pi0.json"
     fi
     stash
 }

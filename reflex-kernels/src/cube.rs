@@ -141,6 +141,32 @@ pub(crate) fn residual_rms_norm<const R: usize>(
     (sum.reshape(dims), out.reshape(dims))
 }
 
+pub(crate) fn residual_adaptive_norm<const R: usize>(
+    x: Tensor<R>,
+    y: Tensor<R>,
+    gate: Tensor<2>,
+    scale: Tensor<2>,
+    shift: Tensor<2>,
+    epsilon: f64,
+) -> (Tensor<R>, Tensor<R>) {
+    let dims = x.dims();
+    let (rows, d) = rows_cols(&dims);
+    let rows_per_batch = rows / dims[0].max(1);
+    let (x, y): (Tensor<2>, Tensor<2>) = (x.reshape([rows, d]), y.reshape([rows, d]));
+    let (sum, out) = <Dispatch as FusedOps>::residual_adaptive_norm(
+        x.into_dispatch(),
+        y.into_dispatch(),
+        gate.into_dispatch(),
+        scale.into_dispatch(),
+        shift.into_dispatch(),
+        rows_per_batch.max(1),
+        epsilon,
+    );
+    let (sum, out): (Tensor<2>, Tensor<2>) =
+        (Tensor::from_dispatch(sum), Tensor::from_dispatch(out));
+    (sum.reshape(dims), out.reshape(dims))
+}
+
 pub(crate) fn gated_residual<const R: usize>(
     x: Tensor<R>,
     y: Tensor<R>,

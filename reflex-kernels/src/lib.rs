@@ -24,6 +24,8 @@
 //! | [`rms_norm`] | FlashNorm: one cube per row, f32 sum of squares (plane sum + shared memory), second read from L1, Gemma `(1+w)` or Llama `w` gain | reflex-norm `RmsNorm` |
 //! | [`residual_rms_norm`] | the residual add and FlashNorm in one cube per row: the sum rounded to the activation dtype and written (the next residual stream), its statistics, then the normed sum | `gated_residual` then `rms_norm` |
 //! | [`adaptive_norm`] | the same kernel with `(1+scale)·…+shift` rows, read in place from the modulation buffer | reflex-norm `AdaptiveRmsNorm` body |
+//! | [`modulation`], [`modulated_norm`] | [`fused_adaptive_norm`]'s two halves apart, for a `cond` that repeats (Pi0.5's fixed time schedule: the modulations are made once per step constants, not in every step) | the same references |
+//! | [`residual_adaptive_norm`] | the gated residual `x + y·gate` and the adaptive norm under a modulation in one cube per row (Pi0.5's expert between sublayers) | `gated_residual` then `modulated_norm` |
 //! | [`fused_adaptive_norm`] | FusedAdaLN: a split-K GEMV for `cond·W+b` (f32 accumulation) + the adaptive norm reading its output, gate returned as a view | `AdaptiveRmsNorm::forward` |
 //! | [`layer_norm`], [`layer_norm_module`] | one cube per row: the f32 mean, then the variance of `x − mean` (second read from L1), then `(x − mean)·rsqrt(var + eps)·γ + β`, one rounding | `(x_f32 − mean)·…` as burn ops (f32 statistics, two passes); `layer_norm_module`: the module's own `forward` |
 //! | [`activation`] | one elementwise kernel `act(x)` in f32, one rounding (SigLIP's tanh GELU, or SiLU) | `reference::gelu_tanh` / `reference::silu` |
@@ -116,7 +118,10 @@ pub use gemm::{CUBLASLT_MIN_ROWS, GemmStrategy, linear, matmul, row_major};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
 pub use layer_norm::{layer_norm, layer_norm_module};
 pub use merge::{GatherPlan, GatherRun, merge_gather};
-pub use norm::{adaptive_norm, fused_adaptive_norm, residual_rms_norm, rms_norm};
+pub use norm::{
+    adaptive_norm, fused_adaptive_norm, modulated_norm, modulation, residual_adaptive_norm,
+    residual_rms_norm, rms_norm,
+};
 pub use packed::{GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, SeparateQkv};
 pub use profiler::{ProfilerRange, profiler_range};
 pub use residual::gated_residual;

@@ -3,7 +3,6 @@
 use burn::prelude::*;
 
 use crate::error::{check_device, check_dims, check_epsilon, check_float};
-#[cfg(feature = "cuda")]
 use crate::reference::norm::split_modulation;
 use crate::{KernelError, reference};
 
@@ -89,6 +88,63 @@ pub fn residual_rms_norm<const R: usize>(
     Ok((sum, normed))
 }
 
+/// The gated residual `x + y·gate` followed by [`modulated_norm`] of the sum under `m`: returns
+/// (the sum, its norm, the norm's gate), as Pi0.5's expert runs them between sublayers.
+///
+/// CUDA: one kernel (`y·gate` and the sum rounded as the reference rounds them, then the
+/// statistics), where the two ops are two launches; a gate other than one row per batch element
+/// (or one for all) runs the two ops. Elsewhere: [`reference::gated_residual`] then
+/// [`modulated_norm`], bitwise the two ops.
+///
+/// # Shapes
+/// - `x`, `y`: `[B, ..., D]`; `gate`: `[B or 1, 1, …, 1, D]`; `m`: `[B or 1, 3·D]` → `[B, ..., D]`
+///   twice and the norm's gate `[B or 1, 1, …, 1, D]`
+///
+/// # Errors
+/// What [`crate::gated_residual`] and [`modulated_norm`] reject.
+pub fn residual_adaptive_norm<const R: usize>(
+    x: Tensor<R>,
+    y: Tensor<R>,
+    gate: Tensor<R>,
+    m: &Tensor<2>,
+    epsilon: f64,
+) -> Result<(Tensor<R>, Tensor<R>, Tensor<R>), KernelError> {
+    check_float("x", &x)?;
+    check_rank2(&x)?;
+    check_float("modulation", m)?;
+    let xd = x.dims();
+    let d = xd[R - 1];
+    let [mb, m3] = m.dims();
+    if m3 != 3 * d || (mb != 1 && mb != xd[0]) {
+        return Err(KernelError::Shape {
+            what: "modulation",
+            expected: vec![xd[0], 3 * d],
+            got: vec![mb, m3],
+        });
+    }
+    #[cfg(feature = "cuda")]
+    if crate::switch::use_kernel(&x)
+        && crate::switch::kernel_dtype(m.dtype())
+        && y.dims() == xd
+        && y.dtype() == x.dtype()
+        && gate.dtype() == x.dtype()
+        && crate::cube::row_gate(&gate, &xd)
+        && gate.dims()[R - 1] == d
+        && y.device() == x.device()
+        && gate.device() == x.device()
+        && m.device() == x.device()
+    {
+        let (scale, shift, next_gate) = split_modulation::<R>(m.clone(), x.dtype());
+        let g0 = gate.dims()[0];
+        let (sum, out) =
+            crate::cube::residual_adaptive_norm(x, y, gate.reshape([g0, d]), scale, shift, epsilon);
+        return Ok((sum, out, next_gate));
+    }
+    let sum = crate::gated_residual(x, y, Some(gate))?;
+    let (out, next_gate) = modulated_norm(sum.clone(), m, epsilon)?;
+    Ok((sum, out, next_gate))
+}
+
 /// Checks `scale`/`shift`-like rows `[B or 1, D]` against `x` `[B, ..., D]`.
 fn check_rows<const R: usize>(
     what: &'static str,
@@ -157,7 +213,8 @@ pub fn adaptive_norm<const R: usize>(
 /// FusedAdaLN: the modulation `(scale, shift, gate) = dense(cond)` fused with the adaptive norm;
 /// returns `(out, gate)`, both in `x`'s dtype, the gate shaped `[B or 1, 1, …, 1, D]` for
 /// [`crate::gated_residual`]. `out` is laid out row-major `[B, ..., D]`, ready for the next
-/// projection.
+/// projection. [`modulation`] then [`modulated_norm`], which a caller whose `cond` repeats (a
+/// fixed denoising schedule) may run apart, the modulation once.
 ///
 /// CUDA: two kernels — a GEMV (`cond·W + b`, f32 accumulation, in the weight's dtype) and the
 /// adaptive norm reading `scale`/`shift` straight out of its output — where the separate ops
@@ -179,41 +236,91 @@ pub fn fused_adaptive_norm<const R: usize>(
 ) -> Result<(Tensor<R>, Tensor<R>), KernelError> {
     check_float("x", &x)?;
     check_rank2(&x)?;
-    check_float("cond", &cond)?;
-    check_float("weight", &weight)?;
-    let device = x.device();
-    let xd = x.dims();
-    let d = xd[R - 1];
-    let [cb, c] = cond.dims();
-    if cb != 1 && cb != xd[0] {
+    let d = x.dims()[R - 1];
+    if weight.dims()[1] != 3 * d {
         return Err(KernelError::Shape {
-            what: "cond (batch must match x or be 1)",
-            expected: vec![xd[0], c],
-            got: vec![cb, c],
+            what: "weight",
+            expected: vec![weight.dims()[0], 3 * d],
+            got: weight.dims().to_vec(),
         });
     }
-    check_dims("weight", &weight, &[c, 3 * d])?;
+    let m = modulation(cond, weight, bias)?;
+    modulated_norm(x, &m, epsilon)
+}
+
+/// The adaptive norm's modulation `cond·W + b` (`cond` cast to the weight's dtype first),
+/// `[B or 1, 3·D]` in the weight's dtype: scale, shift and gate side by side, as
+/// [`modulated_norm`] reads them.
+///
+/// CUDA: the GEMV of [`fused_adaptive_norm`] (f32 accumulation). Elsewhere: burn's `linear` op,
+/// bitwise the reference's.
+///
+/// # Shapes
+/// - `cond`: `[B or 1, C]`; `weight`: `[C, N]`; `bias`: `[N]` → `[B or 1, N]`
+///
+/// # Errors
+/// Non-float tensors, `cond` not `C` wide, a bias that is not `[N]`, other devices.
+pub fn modulation(
+    cond: Tensor<2>,
+    weight: Tensor<2>,
+    bias: Option<Tensor<1>>,
+) -> Result<Tensor<2>, KernelError> {
+    check_float("cond", &cond)?;
+    check_float("weight", &weight)?;
+    let device = weight.device();
+    let [c, n] = weight.dims();
+    let [cb, cc] = cond.dims();
+    if cc != c {
+        return Err(KernelError::Shape {
+            what: "cond",
+            expected: vec![cb, c],
+            got: vec![cb, cc],
+        });
+    }
     check_device("cond", &cond, &device)?;
-    check_device("weight", &weight, &device)?;
     if let Some(b) = &bias {
         check_float("bias", b)?;
-        check_dims("bias", b, &[3 * d])?;
+        check_dims("bias", b, &[n])?;
         check_device("bias", b, &device)?;
     }
-    check_epsilon(epsilon)?;
+    let cond = cond.cast(weight.dtype());
     #[cfg(feature = "cuda")]
-    if crate::switch::use_kernel(&x)
+    if crate::switch::use_kernel(&weight)
         && crate::switch::kernel_dtype(weight.dtype())
         && bias.as_ref().is_none_or(|b| b.dtype() == weight.dtype())
     {
-        let dtype = x.dtype();
-        let m = crate::cube::modulation(cond.cast(weight.dtype()), weight, bias);
-        let (scale, shift, gate) = split_modulation::<R>(m, dtype);
-        return Ok((crate::cube::adaptive_norm(x, scale, shift, epsilon), gate));
+        return Ok(crate::cube::modulation(cond, weight, bias));
     }
-    Ok(reference::fused_adaptive_norm(
-        x, cond, weight, bias, epsilon,
-    ))
+    Ok(reference::modulation(cond, weight, bias))
+}
+
+/// The adaptive norm of `x` under a [`modulation`] `m` `[B or 1, 3·D]` (scale, shift, gate):
+/// `(out, gate)` as [`fused_adaptive_norm`] returns them, bitwise.
+///
+/// # Shapes
+/// - `x`: `[B, ..., D]`; `m`: `[B or 1, 3·D]`
+///
+/// # Errors
+/// As [`adaptive_norm`]; `m` not `3·D` wide.
+pub fn modulated_norm<const R: usize>(
+    x: Tensor<R>,
+    m: &Tensor<2>,
+    epsilon: f64,
+) -> Result<(Tensor<R>, Tensor<R>), KernelError> {
+    check_float("x", &x)?;
+    check_rank2(&x)?;
+    check_float("modulation", m)?;
+    let d = x.dims()[R - 1];
+    let [mb, m3] = m.dims();
+    if m3 != 3 * d {
+        return Err(KernelError::Shape {
+            what: "modulation",
+            expected: vec![mb, 3 * d],
+            got: vec![mb, m3],
+        });
+    }
+    let (scale, shift, gate) = split_modulation::<R>(m.clone(), x.dtype());
+    Ok((adaptive_norm(x, scale, shift, epsilon)?, gate))
 }
 
 #[cfg(test)]
@@ -310,6 +417,50 @@ mod tests {
             residual_rms_norm(x.clone(), x.clone(), Tensor::ones([3], &device), 1e-6, true),
             Err(KernelError::Shape { what: "weight", .. })
         ));
+    }
+
+    #[test]
+    fn residual_adaptive_norm_matches_f64_and_rejects_bad_modulations() {
+        let (b, t, d) = (2, 3, 16);
+        let mut rng = Rng::new(3);
+        let (x, y) = (rng.normals(b * t * d, 2.0), rng.normals(b * t * d, 1.0));
+        let (g, m) = (rng.normals(d, 0.5), rng.normals(3 * d, 0.5));
+        for device in devices() {
+            let (sum, out, gate) = residual_adaptive_norm(
+                tensor(&x, [b, t, d], &device),
+                tensor(&y, [b, t, d], &device),
+                tensor(&g, [1, 1, d], &device),
+                &tensor(&m, [1, 3 * d], &device),
+                1e-6,
+            )
+            .unwrap();
+            let want_sum = oracle::gated_residual(&widen(&x), &widen(&y), Some(&widen(&g)), d);
+            let (rel, _) = oracle::errors(&host(sum), &want_sum);
+            assert!(rel < 1e-7, "sum: rel {rel}");
+            let (scale, shift) = (widen(&m[..d]), widen(&m[d..2 * d]));
+            let want = oracle::adaptive_norm(&want_sum, &scale, &shift, b * t, d, 1e-6);
+            let (rel, _) = oracle::errors(&host(out), &want);
+            assert!(rel < 1e-6, "norm: rel {rel}");
+            assert_eq!(gate.dims(), [1, 1, d]);
+            assert_eq!(host(gate), widen(&m[2 * d..]));
+        }
+        let device = Device::flex();
+        let x = Tensor::<2>::ones([2, 4], &device);
+        for bad in [[1, 8], [3, 12]] {
+            assert!(matches!(
+                residual_adaptive_norm(
+                    x.clone(),
+                    x.clone(),
+                    Tensor::ones([1, 4], &device),
+                    &Tensor::ones(bad, &device),
+                    1e-6
+                ),
+                Err(KernelError::Shape {
+                    what: "modulation",
+                    ..
+                })
+            ));
+        }
     }
 
     #[test]

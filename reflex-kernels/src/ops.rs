@@ -33,6 +33,19 @@ pub trait FusedOps: Backend {
         unit_offset: bool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>);
 
+    /// The gated residual then the adaptive norm, fused: `x`, `y` `[rows, D]`, `gate`,
+    /// `scale`, `shift` `[B or 1, D]` (row `r` uses row `r / rows_per_batch`) → (`x + y·gate`
+    /// rounded to `x`'s dtype, its [`FusedOps::adaptive_norm`]).
+    fn residual_adaptive_norm(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        gate: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        rows_per_batch: usize,
+        epsilon: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
+
     /// Adaptive norm rows: `x` `[B·T, D]`, `scale`/`shift` `[B or 1, D]` (row `r` uses row
     /// `r / rows_per_batch`) → `[B·T, D]`.
     fn adaptive_norm(

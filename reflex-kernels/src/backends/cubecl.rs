@@ -170,6 +170,9 @@ impl FusedOps for CubeBackend {
             d,
             x_stride,
             y_stride,
+            gate_stride: 0,
+            mod_stride: 0,
+            rows_per_batch: rows.max(1),
             epsilon: epsilon as f32,
             mode: if unit_offset { MODE_GEMMA } else { MODE_LLAMA },
             vector,
@@ -179,7 +182,75 @@ impl FusedOps for CubeBackend {
             &x.client,
             x.clone().binding(),
             y.binding(),
+            None,
+            w.clone().binding(),
             w.binding(),
+            sum.clone().binding(),
+            out.clone().binding(),
+            tys,
+        );
+        (sum, out)
+    }
+
+    fn residual_adaptive_norm(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        gate: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        rows_per_batch: usize,
+        epsilon: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let x = inner_unit(x);
+        let y = inner_unit(y);
+        let gate = inner_unit(gate);
+        let scale = inner_unit(scale);
+        let shift = inner_unit(shift);
+        let (rows, d, x_stride) = rows_of(&x);
+        let (_, _, y_stride) = rows_of(&y);
+        // One row (B = 1) broadcasts: its stride is 0.
+        let row_stride = |t: &CubeTensor| {
+            let (r, _, s) = rows_of(t);
+            if r == 1 { 0 } else { s }
+        };
+        let (gate_stride, mod_stride) = (row_stride(&gate), row_stride(&scale));
+        let vector = pick_vector(
+            x.dtype.size().max(scale.dtype.size()),
+            &[
+                d,
+                x_stride,
+                y_stride,
+                gate_stride,
+                mod_stride,
+                offset_elems(&x),
+                offset_elems(&y),
+                offset_elems(&gate),
+                offset_elems(&scale),
+                offset_elems(&shift),
+            ],
+        );
+        let sum = empty_like(&x, vec![rows, d], x.dtype);
+        let out = empty_like(&x, vec![rows, d], x.dtype);
+        let norm = ResidualRowNorm {
+            rows,
+            d,
+            x_stride,
+            y_stride,
+            gate_stride,
+            mod_stride,
+            rows_per_batch: rows_per_batch.max(1),
+            epsilon: epsilon as f32,
+            mode: MODE_ADAPTIVE,
+            vector,
+        };
+        let tys = [elem(&x), elem(&scale)];
+        norm.launch(
+            &x.client,
+            x.clone().binding(),
+            y.binding(),
+            Some(gate.binding()),
+            scale.binding(),
+            shift.binding(),
             sum.clone().binding(),
             out.clone().binding(),
             tys,

@@ -147,6 +147,48 @@ impl Suite {
                 &want,
                 false,
             );
+            // The residual add fused in front: `x + y` (rounded) and its norm.
+            let (x, xv) = normal(&mut self.rng, [rows, d], 3.0, &dev, dtype);
+            let (y, yv) = normal(&mut self.rng, [rows, d], 1.0, &dev, dtype);
+            let (w, wv) = normal(&mut self.rng, [d], 0.3, &dev, dtype);
+            let (sum, normed) =
+                reflex_kernels::residual_rms_norm(x, y, w, 1e-6, unit_offset).unwrap();
+            let sv = round_to(
+                &xv.iter().zip(&yv).map(|(a, b)| a + b).collect::<Vec<_>>(),
+                dtype,
+            );
+            let rs = reference::gated_residual(
+                f32_tensor(&xv, [rows, d], &dev),
+                f32_tensor(&yv, [rows, d], &dev),
+                None,
+            );
+            let rn = host(reference::rms_norm(
+                f32_tensor(&sv, [rows, d], &dev),
+                f32_tensor(&wv, [d], &dev),
+                1e-6,
+                unit_offset,
+            ));
+            let want_n = oracle::rms_norm(&widen(&sv), &widen(&wv), d, 1e-6, unit_offset);
+            let case = format!("[{rows}, {d}] unit_offset {unit_offset}");
+            let want_s = widen(&sv);
+            self.record(
+                "residual_rms_norm.sum",
+                case.clone(),
+                dtype,
+                &host(sum),
+                &host(rs),
+                &want_s,
+                false,
+            );
+            self.record(
+                "residual_rms_norm",
+                case,
+                dtype,
+                &host(normed),
+                &rn,
+                &want_n,
+                false,
+            );
         }
     }
 
@@ -185,6 +227,59 @@ impl Suite {
                 &got,
                 &r,
                 &want,
+                false,
+            );
+            // The gated residual fused in front (Pi0.5's expert): `x + y·gate`, then the norm
+            // under the same modulation.
+            let (x, xv) = normal(&mut self.rng, [b, t, d], 2.0, &dev, dtype);
+            let (y, yv) = normal(&mut self.rng, [b, t, d], 1.0, &dev, dtype);
+            let (g, gv) = normal(&mut self.rng, [cb, 1, d], 0.5, &dev, dtype);
+            let (sum, out, _) = reflex_kernels::residual_adaptive_norm(
+                x,
+                y,
+                g,
+                &m_dev(&mv, cb, d, &dev, dtype),
+                1e-6,
+            )
+            .unwrap();
+            let sv: Vec<f32> = round_to(
+                &(0..b * t * d)
+                    .map(|i| {
+                        let gi = (i / (t * d)) % cb * d + i % d;
+                        xv[i] + round_to(&[yv[i] * gv[gi]], dtype)[0]
+                    })
+                    .collect::<Vec<_>>(),
+                dtype,
+            );
+            let rs = reference::gated_residual(
+                f32_tensor(&xv, [b, t, d], &dev),
+                f32_tensor(&yv, [b, t, d], &dev),
+                Some(f32_tensor(&gv, [cb, 1, d], &dev)),
+            );
+            let rn = host(reference::adaptive_norm(
+                f32_tensor(&sv, [b, t, d], &dev),
+                mt_narrow(&mv, cb, d, 0, &dev),
+                mt_narrow(&mv, cb, d, d, &dev),
+                1e-6,
+            ));
+            let want_n = oracle::adaptive_norm(&widen(&sv), &pick(0), &pick(d), t, d, 1e-6);
+            let case = format!("[{b}, {t}, {d}] gate rows {cb}");
+            self.record(
+                "residual_adaptive.sum",
+                case.clone(),
+                dtype,
+                &host(sum),
+                &host(rs),
+                &widen(&sv),
+                false,
+            );
+            self.record(
+                "residual_adaptive",
+                case,
+                dtype,
+                &host(out),
+                &rn,
+                &want_n,
                 false,
             );
         }
@@ -496,18 +591,36 @@ impl Suite {
     }
 
     fn merge(&mut self, dtype: DType) {
-        // (frames, frame rows, kv heads, hd, ring slot order, dst start)
-        let cases: [(usize, usize, usize, usize, Vec<usize>, usize); 2] = [
-            (4, FRAME, KV_HEADS, HEAD_DIM, vec![1, 2, 3, 0], 0),
-            (3, 3, 2, 12, vec![2, 0, 1], 2),
+        // (frames, frame rows, kv heads, hd, ring slot order, dst start, ring as strided views):
+        // the last is the denoising loop's write of D, K and V read from the packed QKV output.
+        let cases: [(usize, usize, usize, usize, Vec<usize>, usize, bool); 3] = [
+            (4, FRAME, KV_HEADS, HEAD_DIM, vec![1, 2, 3, 0], 0, false),
+            (3, 3, 2, 12, vec![2, 0, 1], 2, false),
+            (1, DYN, KV_HEADS, HEAD_DIM, vec![0], FRAME, true),
         ];
-        for (n, f, kvh, hd, slots, dst) in cases {
+        for (n, f, kvh, hd, slots, dst, packed) in cases {
             let dev = self.device.clone();
             let ring_rows = n * f;
             let merged_rows = dst + n * f + DYN;
             let row = kvh * hd;
             let (ring_k, rk) = normal(&mut self.rng, [ring_rows, kvh, hd], 1.0, &dev, dtype);
             let (ring_v, rv) = normal(&mut self.rng, [ring_rows, kvh, hd], 1.0, &dev, dtype);
+            let (ring_k, ring_v) = if packed {
+                // [rows, 8·hd | K | V], viewed back as K and V (no copies).
+                let (q, _) = normal(&mut self.rng, [ring_rows, 8 * hd], 1.0, &dev, dtype);
+                let all = Tensor::cat(
+                    vec![
+                        q,
+                        ring_k.reshape([ring_rows, row]),
+                        ring_v.reshape([ring_rows, row]),
+                    ],
+                    1,
+                );
+                let view = |at: usize| all.clone().narrow(1, at, row).reshape([ring_rows, kvh, hd]);
+                (view(8 * hd), view(8 * hd + row))
+            } else {
+                (ring_k, ring_v)
+            };
             let src: Vec<usize> = slots.iter().flat_map(|s| s * f..(s + 1) * f).collect();
             // Poison the plan's rows of the merged buffer; the others must stay as they were.
             let mut init = round_to(&self.rng.normals(merged_rows * row, 1.0), dtype);
@@ -545,7 +658,7 @@ impl Suite {
             let want_k = oracle::rope(&gathered(&rk), &c64, &s64, src.len(), kvh, hd);
             let want_v = gathered(&rv);
             let span = dst * row..(dst + src.len()) * row;
-            let case = format!("{n}×{f} rows, kv {kvh}×{hd}, slots {slots:?}");
+            let case = format!("{n}×{f} rows, kv {kvh}×{hd}, slots {slots:?}, packed {packed}");
             self.record(
                 "merge_gather.k",
                 case.clone(),
@@ -1032,6 +1145,16 @@ fn main() {
 }
 
 /// The kernel name a `linear` check of `rows` rows records: which GEMM actually ran it.
+/// The modulation buffer `[cb, 3·d]` on the device, in `dtype`.
+fn m_dev(mv: &[f32], cb: usize, d: usize, dev: &Device, dtype: DType) -> Tensor<2> {
+    Tensor::<2>::from_data(TensorData::new(mv.to_vec(), [cb, 3 * d]), dev).cast(dtype)
+}
+
+/// Columns `at..at + d` of the f32 modulation `[cb, 3·d]`.
+fn mt_narrow(mv: &[f32], cb: usize, d: usize, at: usize, dev: &Device) -> Tensor<2> {
+    f32_tensor(mv, [cb, 3 * d], dev).narrow(1, at, d)
+}
+
 fn gemm_group(cublas: bool, rows: usize) -> &'static str {
     match (cublas, reflex_kernels::cublaslt_status()) {
         (true, _) if rows < reflex_kernels::cublaslt_min_rows() => "linear tensor-core (few rows)",

@@ -149,22 +149,28 @@ fn residual_row_norms_on_the_cpu_runtime() {
             .zip(&y)
             .map(|(a, b)| f64::from(a + b))
             .collect();
+        let plain = |mode| ResidualRowNorm {
+            rows,
+            d,
+            x_stride: d + 3,
+            y_stride: d,
+            gate_stride: 0,
+            mod_stride: 0,
+            rows_per_batch: rows,
+            epsilon: 1e-6,
+            mode,
+            vector: pick_vector(4, &[d, d + 3]),
+        };
         for mode in [MODE_GEMMA, MODE_LLAMA] {
             let (sum_out, out) = (poisoned(&c, &[rows, d]), poisoned(&c, &[rows, d]));
-            let norm = ResidualRowNorm {
-                rows,
-                d,
-                x_stride: d + 3,
-                y_stride: d,
-                epsilon: 1e-6,
-                mode,
-                vector: pick_vector(4, &[d, d + 3]),
-            };
-            norm.launch(
+            let wh = upload(&c, &w, &[d]);
+            plain(mode).launch(
                 &c,
                 view(&xh, rows, d, d + 3, 0),
                 yh.clone().binding(),
-                upload(&c, &w, &[d]).binding(),
+                None,
+                wh.clone().binding(),
+                wh.binding(),
                 sum_out.clone().binding(),
                 out.clone().binding(),
                 [F32, F32],
@@ -183,6 +189,54 @@ fn residual_row_norms_on_the_cpu_runtime() {
                 2e-6,
             );
         }
+        // Gated residual + adaptive norm (Pi0.5): one modulation buffer [1, 3d] holding scale,
+        // shift and gate.
+        let m = rng.normals(3 * d, 0.5);
+        let mh = upload(&c, &m, &[1, 3 * d]);
+        let gsum: Vec<f32> = x_dense
+            .iter()
+            .zip(&y)
+            .enumerate()
+            .map(|(i, (a, b))| a + b * m[2 * d + i % d])
+            .collect();
+        let (sum_out, out) = (poisoned(&c, &[rows, d]), poisoned(&c, &[rows, d]));
+        ResidualRowNorm {
+            mode: MODE_ADAPTIVE,
+            vector: pick_vector(4, &[d, d + 3, 3 * d]),
+            ..plain(MODE_ADAPTIVE)
+        }
+        .launch(
+            &c,
+            view(&xh, rows, d, d + 3, 0),
+            yh.clone().binding(),
+            Some(view(&mh, 1, d, 3 * d, 2 * d)),
+            view(&mh, 1, d, 3 * d, 0),
+            view(&mh, 1, d, 3 * d, d),
+            sum_out.clone().binding(),
+            out.clone().binding(),
+            [F32, F32],
+        );
+        // The runtime may contract `x + y·g` into one FMA: 1 ulp.
+        check(
+            &format!("gated sum {rows}x{d}"),
+            &read(&c, &sum_out),
+            &widen(&gsum),
+            1e-6,
+        );
+        let want = oracle::adaptive_norm(
+            &widen(&gsum),
+            &widen(&m[..d]),
+            &widen(&m[d..2 * d]),
+            rows,
+            d,
+            1e-6,
+        );
+        check(
+            &format!("residual adaptive {rows}x{d}"),
+            &read(&c, &out),
+            &want,
+            2e-6,
+        );
     }
 }
 

@@ -160,16 +160,19 @@ impl RowNorm {
 fn residual_row_norm_kernel<E: Float, W: Float, N: Size>(
     x: &Tensor<Vector<E, N>>,
     y: &Tensor<Vector<E, N>>,
+    gate: &Tensor<Vector<E, N>>,
     w: &Tensor<Vector<W, N>>,
+    shift: &Tensor<Vector<W, N>>,
     sum: &mut Tensor<Vector<E, N>>,
     out: &mut Tensor<Vector<E, N>>,
     rows: u32,
     d_vec: u32,
-    x_stride: u32,
-    y_stride: u32,
+    strides: Sequence<u32>,
+    rows_per_batch: u32,
     d: f32,
     eps: f32,
     #[comptime] mode: u32,
+    #[comptime] has_gate: bool,
     #[comptime] plane: usize,
     #[comptime] planes: usize,
     #[define(E, W)] _dtypes: [ElemType; 2],
@@ -178,15 +181,25 @@ fn residual_row_norm_kernel<E: Float, W: Float, N: Size>(
     if row >= rows as usize {
         terminate!();
     }
-    let xb = row * x_stride as usize;
-    let yb = row * y_stride as usize;
+    // strides (vectors): x rows, y rows, gate rows, modulation rows (0 = one row for all)
+    let xb = row * strides[0] as usize;
+    let yb = row * strides[1] as usize;
+    let batch = row / rows_per_batch as usize;
+    let gb = batch * strides[2] as usize;
+    let mbase = batch * strides[3] as usize;
     let obase = row * d_vec as usize;
-    // The sum is rounded to the activation dtype (the residual op's output) before its
-    // statistics, so both outputs equal the two ops run one after the other.
+    // The sum is rounded to the activation dtype (the residual op's output; `y·gate` rounded
+    // first, as one op of the reference) before its statistics, so both outputs equal the two
+    // ops run one after the other.
     let mut acc = Vector::<f32, N>::new(0.0);
     let mut j = UNIT_POS as usize;
     while j < d_vec as usize {
-        let t = Vector::<f32, N>::cast_from(x[xb + j]) + Vector::<f32, N>::cast_from(y[yb + j]);
+        let mut yv = Vector::<f32, N>::cast_from(y[yb + j]);
+        if comptime!(has_gate) {
+            let g = Vector::<f32, N>::cast_from(gate[gb + j]);
+            yv = Vector::<f32, N>::cast_from(Vector::<E, N>::cast_from(yv * g));
+        }
+        let t = Vector::<f32, N>::cast_from(x[xb + j]) + yv;
         let r = Vector::<E, N>::cast_from(t);
         sum[obase + j] = r;
         let v = Vector::<f32, N>::cast_from(r);
@@ -202,19 +215,26 @@ fn residual_row_norm_kernel<E: Float, W: Float, N: Size>(
         if comptime!(mode == MODE_GEMMA) {
             let g = Vector::<f32, N>::cast_from(w[j]) + Vector::new(1.0);
             out[obase + j] = Vector::cast_from(n * g);
-        } else {
+        } else if comptime!(mode == MODE_LLAMA) {
             let nc = Vector::<E, N>::cast_from(n);
             let wc = Vector::<E, N>::cast_from(w[j]);
             let prod = Vector::<f32, N>::cast_from(nc) * Vector::<f32, N>::cast_from(wc);
             out[obase + j] = Vector::cast_from(prod);
+        } else {
+            let sc = Vector::<f32, N>::cast_from(w[mbase + j]) + Vector::new(1.0);
+            let sh = Vector::<f32, N>::cast_from(shift[mbase + j]);
+            out[obase + j] = Vector::cast_from(n * sc + sh);
         }
         j += CUBE_DIM as usize;
     }
 }
 
 /// A fused residual + row-norm launch: `x`, `y` rows `[rows, d]` at element strides `x_stride`,
-/// `y_stride`; `w` the gain `[d]`; `sum` (`x + y`, rounded) and `out` (its norm) contiguous
-/// `[rows, d]`; [`MODE_GEMMA`] or [`MODE_LLAMA`].
+/// `y_stride`; with a gate (`gate_stride`: its rows, 0 = one row for all) the residual is
+/// `x + y·gate`; `w` the gain `[d]` ([`MODE_GEMMA`], [`MODE_LLAMA`]) or the scale rows and
+/// `shift` the shift rows ([`MODE_ADAPTIVE`], at `mod_stride`, 0 = one row for all); row `r`
+/// uses gate and modulation row `r / rows_per_batch`; `sum` (the rounded residual) and `out`
+/// (its norm) contiguous `[rows, d]`.
 #[derive(Debug, Clone)]
 pub struct ResidualRowNorm {
     /// Rows.
@@ -225,35 +245,51 @@ pub struct ResidualRowNorm {
     pub x_stride: usize,
     /// Element stride between rows of `y`.
     pub y_stride: usize,
+    /// Element stride between gate rows (0 = broadcast); ignored without a gate.
+    pub gate_stride: usize,
+    /// Element stride between modulation rows (0 = broadcast); adaptive only.
+    pub mod_stride: usize,
+    /// Rows sharing one gate and modulation row.
+    pub rows_per_batch: usize,
     /// Added to the mean square.
     pub epsilon: f32,
-    /// [`MODE_GEMMA`] or [`MODE_LLAMA`].
+    /// [`MODE_GEMMA`], [`MODE_LLAMA`] or [`MODE_ADAPTIVE`].
     pub mode: u32,
-    /// Vector width (divides `d` and both strides; see [`super::pick_vector`]).
+    /// Vector width (divides `d` and every stride; see [`super::pick_vector`]).
     pub vector: usize,
 }
 
 impl ResidualRowNorm {
-    /// Launches the kernel.
+    /// Launches the kernel; `gate` `None`: a plain residual; `shift` only read in
+    /// [`MODE_ADAPTIVE`].
     #[allow(clippy::too_many_arguments)]
     pub fn launch(
         &self,
         client: &Client,
         x: TensorBinding,
         y: TensorBinding,
+        gate: Option<TensorBinding>,
         w: TensorBinding,
+        shift: TensorBinding,
         sum: TensorBinding,
         out: TensorBinding,
         [e, wt]: [ElemType; 2],
     ) {
-        assert!(
-            self.mode != MODE_ADAPTIVE,
-            "the fused residual norm has no adaptive mode"
-        );
         let topo = Topology::of(client);
         let d_vec = self.d / self.vector;
         let units = topo.units_for(d_vec);
         let planes = units.div_ceil(topo.plane);
+        let has_gate = gate.is_some();
+        let gate = gate.unwrap_or_else(|| y.clone());
+        let strides = [
+            self.x_stride,
+            self.y_stride,
+            self.gate_stride,
+            self.mod_stride,
+        ]
+        .map(|s| (s / self.vector) as u32)
+        .into_iter()
+        .collect::<SequenceArg<u32>>();
         residual_row_norm_kernel::launch(
             client,
             grid_1d(self.rows),
@@ -261,16 +297,19 @@ impl ResidualRowNorm {
             self.vector,
             x.into_tensor_arg(),
             y.into_tensor_arg(),
+            gate.into_tensor_arg(),
             w.into_tensor_arg(),
+            shift.into_tensor_arg(),
             sum.into_tensor_arg(),
             out.into_tensor_arg(),
             self.rows as u32,
             d_vec as u32,
-            (self.x_stride / self.vector) as u32,
-            (self.y_stride / self.vector) as u32,
+            strides,
+            self.rows_per_batch.max(1) as u32,
             self.d as f32,
             self.epsilon,
             self.mode,
+            has_gate,
             topo.plane,
             planes,
             [e, wt],

@@ -16,6 +16,8 @@ mod rope;
 pub use attention::{MASK_VALUE, attention};
 pub use glu::{activation, gelu_tanh, glu, silu};
 pub use merge::merge_gather;
-pub use norm::{adaptive_norm, fused_adaptive_norm, layer_norm, rms_norm, rms_normalize_f32};
+pub use norm::{
+    adaptive_norm, fused_adaptive_norm, layer_norm, modulation, rms_norm, rms_normalize_f32,
+};
 pub use residual::gated_residual;
 pub use rope::rotate_half;

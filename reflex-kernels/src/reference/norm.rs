@@ -107,8 +107,13 @@ pub fn fused_adaptive_norm<const R: usize>(
 ) -> (Tensor<R>, Tensor<R>) {
     let dtype = x.dtype();
     let cond = cond.cast(weight.dtype());
-    let (scale, shift, gate) = split_modulation::<R>(linear(cond, weight, bias), dtype);
+    let (scale, shift, gate) = split_modulation::<R>(modulation(cond, weight, bias), dtype);
     (adaptive_norm(x, scale, shift, epsilon), gate)
+}
+
+/// The modulation `cond·W + b` (`cond` already in the weight's dtype), burn's `linear` op.
+pub fn modulation(cond: Tensor<2>, weight: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
+    linear(cond, weight, bias)
 }
 
 /// The modulation `m` `[B or 1, 3·D]` as `(scale, shift, gate)`: scale and shift `[B or 1, D]`

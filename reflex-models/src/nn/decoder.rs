@@ -214,9 +214,10 @@ impl DecoderNorm {
 
 impl DecoderNorm {
     /// The (gated) residual `x + y·gate` and this norm of the sum: (the sum, the normed sum, the
-    /// norm's gate). A plain RMSNorm with f32 statistics after an ungated residual runs as one
-    /// fused kernel on CUDA ([`reflex_kernels::residual_rms_norm`]); everything else as the two
-    /// ops. Bitwise the two ops on CPU.
+    /// norm's gate). One fused kernel on CUDA for a plain RMSNorm with f32 statistics after an
+    /// ungated residual ([`reflex_kernels::residual_rms_norm`]) and for an adaptive norm with its
+    /// `modulation` made beforehand after a gated one ([`reflex_kernels::residual_adaptive_norm`]);
+    /// everything else as the two ops. Bitwise the two ops on CPU.
     ///
     /// # Shapes
     /// - `x`, `y`: `[T, d]`; `gate`: `[1, d]`; `cond`: `[1, cond_dim]` (adaptive only)
@@ -226,6 +227,7 @@ impl DecoderNorm {
         y: Tensor<2>,
         gate: Option<Tensor<2>>,
         cond: Option<&Tensor<2>>,
+        modulation: Option<&Tensor<2>>,
     ) -> crate::Result<(Tensor<2>, Tensor<2>, Option<Tensor<2>>)> {
         if let (DecoderNormKind::Rms(n), None, NormStatistics::F32) =
             (&self.kind, &gate, self.statistics)
@@ -234,9 +236,57 @@ impl DecoderNorm {
                 reflex_kernels::residual_rms_norm(x, y, n.weight.val(), n.epsilon, n.unit_offset)?;
             return Ok((sum, h, None));
         }
+        if let (DecoderNormKind::Adaptive(n), NormStatistics::F32, Some(g), Some(m)) =
+            (&self.kind, self.statistics, &gate, modulation)
+        {
+            let (sum, h, next) =
+                reflex_kernels::residual_adaptive_norm(x, y, g.clone(), m, n.epsilon)?;
+            return Ok((sum, h, Some(next)));
+        }
         let sum = gated_residual(x, y, gate)?;
-        let (h, g) = self.forward(sum.clone(), cond)?;
+        let (h, g) = self.forward_modulated(sum.clone(), cond, modulation)?;
         Ok((sum, h, g))
+    }
+
+    /// An adaptive norm's modulation under `cond` (`[1, 3·d]`: scale, shift, gate), for
+    /// [`DecoderNorm::forward_modulated`]: made once where `cond` repeats (the expert's fixed
+    /// time schedule). `None` for a plain norm or activation-dtype statistics.
+    ///
+    /// # Errors
+    /// A `cond` of another width than the norm's condition.
+    pub fn modulation(&self, cond: &Tensor<2>) -> crate::Result<Option<Tensor<2>>> {
+        match (&self.kind, self.statistics) {
+            (DecoderNormKind::Adaptive(n), NormStatistics::F32) => {
+                let bias = n.dense.bias.as_ref().map(|b| b.val());
+                Ok(Some(reflex_kernels::modulation(
+                    cond.clone(),
+                    n.dense.weight.val(),
+                    bias,
+                )?))
+            }
+            _ => Ok(None),
+        }
+    }
+
+    /// [`DecoderNorm::forward`] with the adaptive norm's modulation made beforehand
+    /// ([`DecoderNorm::modulation`] of the same `cond`): bitwise the same outputs, without the
+    /// GEMV. Without a modulation (or for a plain norm), [`DecoderNorm::forward`].
+    ///
+    /// # Shapes
+    /// - `x`: `[T, d]`; `modulation`: `[1, 3·d]`; outputs as [`DecoderNorm::forward`]
+    pub fn forward_modulated(
+        &self,
+        x: Tensor<2>,
+        cond: Option<&Tensor<2>>,
+        modulation: Option<&Tensor<2>>,
+    ) -> crate::Result<(Tensor<2>, Option<Tensor<2>>)> {
+        if let (DecoderNormKind::Adaptive(n), NormStatistics::F32, Some(m)) =
+            (&self.kind, self.statistics, modulation)
+        {
+            let (y, g) = reflex_kernels::modulated_norm(x, m, n.epsilon)?;
+            return Ok((y, Some(g)));
+        }
+        self.forward(x, cond)
     }
 }
 
@@ -530,7 +580,20 @@ impl DecoderLayer {
         x: &Tensor<2>,
         cond: Option<&Tensor<2>>,
     ) -> crate::Result<Projected> {
-        let (h, gate) = self.input_layernorm.forward(x.clone(), cond)?;
+        self.pre_attention_modulated(x, cond, None)
+    }
+
+    /// [`DecoderLayer::pre_attention`] with the input norm's modulation made beforehand
+    /// ([`DecoderNorm::modulation`]).
+    pub fn pre_attention_modulated(
+        &self,
+        x: &Tensor<2>,
+        cond: Option<&Tensor<2>>,
+        modulation: Option<&Tensor<2>>,
+    ) -> crate::Result<Projected> {
+        let (h, gate) = self
+            .input_layernorm
+            .forward_modulated(x.clone(), cond, modulation)?;
         Ok(self.project(h, gate))
     }
 
@@ -558,6 +621,7 @@ impl DecoderLayer {
             self.self_attn.out::<3, 2>(attn),
             gate,
             cond,
+            None,
         )?;
         Ok(gated_residual(x, self.mlp.forward(h)?, gate)?)
     }
@@ -565,6 +629,8 @@ impl DecoderLayer {
     /// [`DecoderLayer::post_attention`] with the next norm (the next layer's input norm, or the
     /// stack's final norm) applied to the output in the same step: (the output, the normed
     /// output, that norm's gate), so the last residual and the next norm can fuse.
+    /// `modulations`: this layer's post-attention norm's and the next norm's, made beforehand
+    /// ([`DecoderNorm::modulation`]; `None` computes them from `cond`).
     ///
     /// # Shapes
     /// - as [`DecoderLayer::post_attention`]; the normed output `[T, d_model]`
@@ -575,14 +641,16 @@ impl DecoderLayer {
         gate: Option<Tensor<2>>,
         cond: Option<&Tensor<2>>,
         next: &DecoderNorm,
+        [post, after]: [Option<&Tensor<2>>; 2],
     ) -> crate::Result<(Tensor<2>, Tensor<2>, Option<Tensor<2>>)> {
         let (x, h, gate) = self.post_attention_layernorm.forward_residual(
             x,
             self.self_attn.out::<3, 2>(attn),
             gate,
             cond,
+            post,
         )?;
-        next.forward_residual(x, self.mlp.forward(h)?, gate, cond)
+        next.forward_residual(x, self.mlp.forward(h)?, gate, cond, after)
     }
 }
 
@@ -598,6 +666,28 @@ pub struct Decoder {
 }
 
 impl Decoder {
+    /// Every norm's modulation under `cond` ([`DecoderNorm::modulation`]), in the order the
+    /// stack runs them: each layer's input then post-attention norm, then the final norm. Empty
+    /// unless every norm is adaptive with f32 statistics (Pi0.5's expert).
+    ///
+    /// # Errors
+    /// A `cond` of another width than the norms' condition.
+    pub fn modulations(&self, cond: &Tensor<2>) -> crate::Result<Vec<Tensor<2>>> {
+        let norms = self
+            .layers
+            .iter()
+            .flat_map(|l| [&l.input_layernorm, &l.post_attention_layernorm])
+            .chain([&self.norm]);
+        let mut out = Vec::new();
+        for n in norms {
+            match n.modulation(cond)? {
+                Some(m) => out.push(m),
+                None => return Ok(Vec::new()),
+            }
+        }
+        Ok(out)
+    }
+
     /// Sets the statistics of every norm of the stack: both norms of every layer and the final
     /// norm ([`NormStatistics::ActivationDtype`] is for studies only).
     pub fn set_norm_statistics(&mut self, statistics: NormStatistics) {

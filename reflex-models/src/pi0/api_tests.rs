@@ -492,3 +492,44 @@ fn rotated_layer0_keys_match_the_fixture() {
         assert!(rel_err(&values(seg.layers[0].k.clone().swap_dims(0, 1)), want) > 1e-2);
     }
 }
+
+/// PI0.5's modulations made once with the step's constants give bitwise the step that makes
+/// them itself (one per norm: input and post-attention per layer, then the final norm); PI0 has
+/// none.
+#[test]
+fn precomputed_modulations_are_bitwise_the_step_that_makes_them() {
+    let device = Device::flex();
+    for name in ["pi0", "pi05"] {
+        let m = model(name, &device);
+        let (frame, state, noise) = fixture_inputs(name, &device);
+        let prefix = m
+            .embed_frame(
+                &frame.images,
+                &frame.image_masks,
+                &frame.tokens,
+                &frame.token_masks,
+            )
+            .unwrap();
+        let first = count_valid(&prefix.valid);
+        let positions = positions_after(0, &prefix.valid);
+        let seg = m
+            .encode_segment(prefix.embs.clone(), &prefix.valid, &positions, None)
+            .unwrap();
+        let ctx = m.rotate_segment(&seg).unwrap();
+        let made = m.step_constants(0.3, first).unwrap();
+        let layers = m.config().arch.expert_gemma.depth;
+        let want = if name == "pi05" { 2 * layers + 1 } else { 0 };
+        assert_eq!(made.modulations.len(), want, "{name}");
+        let mut bare = made.clone();
+        bare.modulations.clear();
+        let rule = m.suffix_rule();
+        let run = |c: &super::StepConstants| {
+            let mut attend = super::ConcatAttention::new(&ctx, &rule, &device);
+            let v = m
+                .denoise_step_prepared(&noise, c, state.as_ref(), &mut attend)
+                .unwrap();
+            values(v).iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(run(&made), run(&bare), "{name}");
+    }
+}

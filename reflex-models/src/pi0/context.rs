@@ -291,8 +291,13 @@ pub(crate) fn encode_layers_planned(
     let (mask, cos, sin) = (&plan.mask, &plan.cos, &plan.sin);
     let mut x = embs.cast(dtype);
     let mut out = Vec::with_capacity(layers.len());
+    // Each layer's last residual runs with the next layer's input norm (fused on CUDA).
+    let mut normed: Option<(Tensor<2>, Option<Tensor<2>>)> = None;
     for (l, layer) in layers.iter().enumerate() {
-        let p = layer.pre_attention(&x, None)?;
+        let p = match normed.take() {
+            Some((h, gate)) => layer.project(h, gate),
+            None => layer.pre_attention(&x, None)?,
+        };
         out.push(LayerKv {
             k: p.k.clone(),
             v: p.v.clone(),
@@ -316,7 +321,10 @@ pub(crate) fn encode_layers_planned(
             Some(mask),
         )?
         .squeeze_dim::<3>(0);
-        x = layer.post_attention(x, a, p.gate, None)?;
+        let next = &layers[l + 1].input_layernorm;
+        let (out, h, gate) = layer.post_attention_into(x, a, p.gate, None, next, [None, None])?;
+        x = out;
+        normed = Some((h, gate));
     }
     Ok(SegmentKv {
         layers: out,

@@ -405,11 +405,16 @@ impl PiModel {
         let positions = self.suffix_positions(first_position);
         self.check_positions(&positions)?;
         let (cos, sin) = self.rope.cos_sin(&positions, &self.device);
+        let modulations = match self.head.condition(time.clone()) {
+            Some(cond) => self.paligemma_with_expert.gemma_expert.modulations(&cond)?,
+            None => Vec::new(),
+        };
         Ok(StepConstants {
             time,
             cos,
             sin,
             rebased: None,
+            modulations,
         })
     }
 
@@ -483,23 +488,28 @@ impl PiModel {
         // Each layer's last residual runs with the next norm (fused on CUDA), so the next layer
         // starts from its normed input.
         let mut normed: Option<(Tensor<2>, Option<Tensor<2>>)> = None;
+        // PI0.5: every norm's modulation at this `t`, made with the step's constants (the
+        // stack's order: input and post-attention norm per layer, then the final norm).
+        let m = |i: usize| c.modulations.get(i);
         for (l, layer) in layers.iter().enumerate() {
             let p = match normed.take() {
                 Some((h, gate)) => layer.project(h, gate),
-                None => layer.pre_attention(&x, cond.as_ref())?,
+                None => layer.pre_attention_modulated(&x, cond.as_ref(), m(2 * l))?,
             };
             let q = rope(p.q, cos, sin)?;
             let a = attend.attend_unrotated(l, q, p.k, p.v, cos, sin)?;
             let next = layers
                 .get(l + 1)
                 .map_or(&expert.norm, |n| &n.input_layernorm);
-            let (out, h, gate) = layer.post_attention_into(x, a, p.gate, cond.as_ref(), next)?;
+            let mods = [m(2 * l + 1), m(2 * l + 2)];
+            let (out, h, gate) =
+                layer.post_attention_into(x, a, p.gate, cond.as_ref(), next, mods)?;
             x = out;
             normed = Some((h, gate));
         }
         let h = match normed {
             Some((h, _)) => h,
-            None => expert.norm.forward(x, cond.as_ref())?.0,
+            None => expert.norm.forward_modulated(x, cond.as_ref(), m(0))?.0,
         };
         let chunk = self.config.arch.chunk_size;
         let s = h.dims()[0];
@@ -522,6 +532,12 @@ pub struct StepConstants {
     pub sin: Tensor<2>,
     /// SmolVLA's cross layers: cos/sin at the query positions re-based to `0..chunk`.
     pub rebased: Option<(Tensor<2>, Tensor<2>)>,
+    /// PI0.5: the expert's adaptive-norm modulations at `t` ([`Decoder::modulations`]: the
+    /// condition depends on `t` alone, so the GEMVs run here once instead of in every step);
+    /// empty otherwise, and a step then computes them itself.
+    ///
+    /// [`Decoder::modulations`]: crate::nn::Decoder::modulations
+    pub modulations: Vec<Tensor<2>>,
 }
 
 /// The attention of the expert's suffix in layer `layer`, given its rotated queries

@@ -109,16 +109,21 @@ impl PiHead {
                 };
                 Suffix { embs, cond: None }
             }
-            Self::Pi05(h) => {
-                let cond = silu(linear(
-                    &h.time_mlp_out,
-                    silu(linear(&h.time_mlp_in, time_emb)),
-                ));
-                Suffix {
-                    embs: linear(&h.action_in_proj, x_t),
-                    cond: Some(cond),
-                }
-            }
+            Self::Pi05(h) => Suffix {
+                embs: linear(&h.action_in_proj, x_t),
+                cond: self.condition(time_emb),
+            },
+        }
+    }
+
+    /// PI0.5's adaptive-norm condition `silu(time_mlp(time_emb))` (`[1, width]`); PI0 has none.
+    pub fn condition(&self, time_emb: Tensor<2>) -> Option<Tensor<2>> {
+        match self {
+            Self::Pi0(_) => None,
+            Self::Pi05(h) => Some(silu(linear(
+                &h.time_mlp_out,
+                silu(linear(&h.time_mlp_in, time_emb)),
+            ))),
         }
     }
 

@@ -162,6 +162,7 @@ impl SmolVlaModel {
             cos,
             sin,
             rebased: Some(self.rope.cos_sin(&rebased, &self.device)),
+            modulations: Vec::new(),
         })
     }
 
