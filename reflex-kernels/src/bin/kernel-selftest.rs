@@ -593,7 +593,7 @@ impl Suite {
     fn merge(&mut self, dtype: DType) {
         // (frames, frame rows, kv heads, hd, ring slot order, dst start, ring as strided views):
         // the last is the denoising loop's write of D, K and V read from the packed QKV output.
-        let cases: [(usize, usize, usize, usize, Vec<usize>, usize, bool); 3] = [
+        let cases: [MergeCase; 3] = [
             (4, FRAME, KV_HEADS, HEAD_DIM, vec![1, 2, 3, 0], 0, false),
             (3, 3, 2, 12, vec![2, 0, 1], 2, false),
             (1, DYN, KV_HEADS, HEAD_DIM, vec![0], FRAME, true),
@@ -1145,6 +1145,9 @@ fn main() {
 }
 
 /// The kernel name a `linear` check of `rows` rows records: which GEMM actually ran it.
+/// A merge check: frames, frame rows, kv heads, hd, ring slot order, dst start, strided ring.
+type MergeCase = (usize, usize, usize, usize, Vec<usize>, usize, bool);
+
 /// The modulation buffer `[cb, 3·d]` on the device, in `dtype`.
 fn m_dev(mv: &[f32], cb: usize, d: usize, dev: &Device, dtype: DType) -> Tensor<2> {
     Tensor::<2>::from_data(TensorData::new(mv.to_vec(), [cb, 3 * d]), dev).cast(dtype)
