@@ -147,49 +147,9 @@ impl FusedOps for CubeBackend {
         epsilon: f64,
         unit_offset: bool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        let x = inner_unit(x);
-        let y = inner_unit(y);
-        let w = into_contiguous(weight);
-        let (rows, d, x_stride) = rows_of(&x);
-        let (_, _, y_stride) = rows_of(&y);
-        let vector = pick_vector(
-            x.dtype.size().max(w.dtype.size()),
-            &[
-                d,
-                x_stride,
-                y_stride,
-                offset_elems(&x),
-                offset_elems(&y),
-                offset_elems(&w),
-            ],
-        );
-        let sum = empty_like(&x, vec![rows, d], x.dtype);
-        let out = empty_like(&x, vec![rows, d], x.dtype);
-        let norm = ResidualRowNorm {
-            rows,
-            d,
-            x_stride,
-            y_stride,
-            gate_stride: 0,
-            mod_stride: 0,
-            rows_per_batch: rows.max(1),
-            epsilon: epsilon as f32,
-            mode: if unit_offset { MODE_GEMMA } else { MODE_LLAMA },
-            vector,
-        };
-        let tys = [elem(&x), elem(&w)];
-        norm.launch(
-            &x.client,
-            x.clone().binding(),
-            y.binding(),
-            None,
-            w.clone().binding(),
-            w.binding(),
-            sum.clone().binding(),
-            out.clone().binding(),
-            tys,
-        );
-        (sum, out)
+        let mode = if unit_offset { MODE_GEMMA } else { MODE_LLAMA };
+        let rows = x.meta.shape()[0];
+        residual_norm(x, y, None, weight, None, mode, rows, epsilon)
     }
 
     fn residual_adaptive_norm(
@@ -201,61 +161,17 @@ impl FusedOps for CubeBackend {
         rows_per_batch: usize,
         epsilon: f64,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        let x = inner_unit(x);
-        let y = inner_unit(y);
-        let gate = inner_unit(gate);
-        let scale = inner_unit(scale);
-        let shift = inner_unit(shift);
-        let (rows, d, x_stride) = rows_of(&x);
-        let (_, _, y_stride) = rows_of(&y);
-        // One row (B = 1) broadcasts: its stride is 0.
-        let row_stride = |t: &CubeTensor| {
-            let (r, _, s) = rows_of(t);
-            if r == 1 { 0 } else { s }
-        };
-        let (gate_stride, mod_stride) = (row_stride(&gate), row_stride(&scale));
-        let vector = pick_vector(
-            x.dtype.size().max(scale.dtype.size()),
-            &[
-                d,
-                x_stride,
-                y_stride,
-                gate_stride,
-                mod_stride,
-                offset_elems(&x),
-                offset_elems(&y),
-                offset_elems(&gate),
-                offset_elems(&scale),
-                offset_elems(&shift),
-            ],
-        );
-        let sum = empty_like(&x, vec![rows, d], x.dtype);
-        let out = empty_like(&x, vec![rows, d], x.dtype);
-        let norm = ResidualRowNorm {
-            rows,
-            d,
-            x_stride,
-            y_stride,
-            gate_stride,
-            mod_stride,
-            rows_per_batch: rows_per_batch.max(1),
-            epsilon: epsilon as f32,
-            mode: MODE_ADAPTIVE,
-            vector,
-        };
-        let tys = [elem(&x), elem(&scale)];
-        norm.launch(
-            &x.client,
-            x.clone().binding(),
-            y.binding(),
-            Some(gate.binding()),
-            scale.binding(),
-            shift.binding(),
-            sum.clone().binding(),
-            out.clone().binding(),
-            tys,
-        );
-        (sum, out)
+        let (gate, shift) = (Some(gate), Some(shift));
+        residual_norm(
+            x,
+            y,
+            gate,
+            scale,
+            shift,
+            MODE_ADAPTIVE,
+            rows_per_batch,
+            epsilon,
+        )
     }
 
     fn adaptive_norm(
@@ -664,6 +580,80 @@ fn modulation(cond: CubeTensor, weight: CubeTensor, bias: Option<CubeTensor>) ->
         ty,
     );
     out
+}
+
+/// The fused residual + row norm ([`ResidualRowNorm`]): `x + y` (`x + y·gate` with a gate row
+/// per batch element or one for all), then the norm of `mode`: `w` the gain `[D]` (Gemma/Llama)
+/// or the scale rows with `shift` (adaptive). Returns (the sum, its norm), both `[rows, D]`.
+#[allow(clippy::too_many_arguments)]
+fn residual_norm(
+    x: CubeTensor,
+    y: CubeTensor,
+    gate: Option<CubeTensor>,
+    w: CubeTensor,
+    shift: Option<CubeTensor>,
+    mode: u32,
+    rows_per_batch: usize,
+    epsilon: f64,
+) -> (CubeTensor, CubeTensor) {
+    let x = inner_unit(x);
+    let y = inner_unit(y);
+    let gate = gate.map(inner_unit);
+    let w = inner_unit(w);
+    let shift = shift.map(inner_unit);
+    let (rows, d, x_stride) = rows_of(&x);
+    let (_, _, y_stride) = rows_of(&y);
+    // One row (B = 1) broadcasts: its stride is 0.
+    let row_stride = |t: &CubeTensor| {
+        let (r, _, s) = rows_of(t);
+        if r == 1 { 0 } else { s }
+    };
+    let gate_stride = gate.as_ref().map_or(0, row_stride);
+    let mod_stride = if mode == MODE_ADAPTIVE {
+        row_stride(&w)
+    } else {
+        0
+    };
+    let mut multiples = vec![
+        d,
+        x_stride,
+        y_stride,
+        gate_stride,
+        mod_stride,
+        offset_elems(&x),
+        offset_elems(&y),
+        offset_elems(&w),
+    ];
+    multiples.extend(gate.iter().chain(&shift).map(offset_elems));
+    let vector = pick_vector(x.dtype.size().max(w.dtype.size()), &multiples);
+    let sum = empty_like(&x, vec![rows, d], x.dtype);
+    let out = empty_like(&x, vec![rows, d], x.dtype);
+    let norm = ResidualRowNorm {
+        rows,
+        d,
+        x_stride,
+        y_stride,
+        gate_stride,
+        mod_stride,
+        rows_per_batch: rows_per_batch.max(1),
+        epsilon: epsilon as f32,
+        mode,
+        vector,
+    };
+    let tys = [elem(&x), elem(&w)];
+    let shift = shift.unwrap_or_else(|| w.clone());
+    norm.launch(
+        &x.client,
+        x.clone().binding(),
+        y.binding(),
+        gate.map(|g| g.binding()),
+        w.binding(),
+        shift.binding(),
+        sum.clone().binding(),
+        out.clone().binding(),
+        tys,
+    );
+    (sum, out)
 }
 
 fn residual(

@@ -74,20 +74,35 @@ fn row_norm_kernel<E: Float, W: Float, N: Size>(
     let mut j = UNIT_POS as usize;
     while j < d_vec as usize {
         let n = Vector::<f32, N>::cast_from(x[base + j]) * Vector::new(r);
-        if comptime!(mode == MODE_GEMMA) {
-            let g = Vector::<f32, N>::cast_from(w[j]) + Vector::new(1.0);
-            out[obase + j] = Vector::cast_from(n * g);
-        } else if comptime!(mode == MODE_LLAMA) {
-            let nc = Vector::<E, N>::cast_from(n);
-            let wc = Vector::<E, N>::cast_from(w[j]);
-            let prod = Vector::<f32, N>::cast_from(nc) * Vector::<f32, N>::cast_from(wc);
-            out[obase + j] = Vector::cast_from(prod);
-        } else {
-            let s = Vector::<f32, N>::cast_from(w[mbase + j]) + Vector::new(1.0);
-            let t = Vector::<f32, N>::cast_from(shift[mbase + j]);
-            out[obase + j] = Vector::cast_from(n * s + t);
-        }
+        out[obase + j] = gained::<E, W, N>(n, w, shift, j, mbase, mode);
         j += CUBE_DIM as usize;
+    }
+}
+
+/// The normalised vector `n` (f32) at element vector `j` with the mode's gain, rounded to the
+/// activation dtype: Gemma `n·(1 + w)` then one cast; Llama `cast(n)·cast(w)`; adaptive
+/// `n·(1 + scale) + shift` from the modulation row at `mbase`, then one cast.
+#[cube]
+fn gained<E: Float, W: Float, N: Size>(
+    n: Vector<f32, N>,
+    w: &Tensor<Vector<W, N>>,
+    shift: &Tensor<Vector<W, N>>,
+    j: usize,
+    mbase: usize,
+    #[comptime] mode: u32,
+) -> Vector<E, N> {
+    if comptime!(mode == MODE_GEMMA) {
+        let g = Vector::<f32, N>::cast_from(w[j]) + Vector::new(1.0);
+        Vector::cast_from(n * g)
+    } else if comptime!(mode == MODE_LLAMA) {
+        let nc = Vector::<E, N>::cast_from(n);
+        let wc = Vector::<E, N>::cast_from(w[j]);
+        let prod = Vector::<f32, N>::cast_from(nc) * Vector::<f32, N>::cast_from(wc);
+        Vector::cast_from(prod)
+    } else {
+        let s = Vector::<f32, N>::cast_from(w[mbase + j]) + Vector::new(1.0);
+        let t = Vector::<f32, N>::cast_from(shift[mbase + j]);
+        Vector::cast_from(n * s + t)
     }
 }
 
@@ -212,19 +227,7 @@ fn residual_row_norm_kernel<E: Float, W: Float, N: Size>(
     let mut j = UNIT_POS as usize;
     while j < d_vec as usize {
         let n = Vector::<f32, N>::cast_from(sum[obase + j]) * Vector::new(r);
-        if comptime!(mode == MODE_GEMMA) {
-            let g = Vector::<f32, N>::cast_from(w[j]) + Vector::new(1.0);
-            out[obase + j] = Vector::cast_from(n * g);
-        } else if comptime!(mode == MODE_LLAMA) {
-            let nc = Vector::<E, N>::cast_from(n);
-            let wc = Vector::<E, N>::cast_from(w[j]);
-            let prod = Vector::<f32, N>::cast_from(nc) * Vector::<f32, N>::cast_from(wc);
-            out[obase + j] = Vector::cast_from(prod);
-        } else {
-            let sc = Vector::<f32, N>::cast_from(w[mbase + j]) + Vector::new(1.0);
-            let sh = Vector::<f32, N>::cast_from(shift[mbase + j]);
-            out[obase + j] = Vector::cast_from(n * sc + sh);
-        }
+        out[obase + j] = gained::<E, W, N>(n, w, shift, j, mbase, mode);
         j += CUBE_DIM as usize;
     }
 }

@@ -18,6 +18,29 @@ fn model(name: &str, device: &Device) -> PiModel {
     load_fixture(name, device).model
 }
 
+/// The fixture frame of `name` encoded and rotated as `m`'s context, with the fixture's state
+/// and noise.
+fn fixture_context(
+    m: &PiModel,
+    name: &str,
+    device: &Device,
+) -> (Context, Option<Tensor<1>>, Tensor<2>) {
+    let (frame, state, noise) = fixture_inputs(name, device);
+    let prefix = m
+        .embed_frame(
+            &frame.images,
+            &frame.image_masks,
+            &frame.tokens,
+            &frame.token_masks,
+        )
+        .unwrap();
+    let positions = positions_after(0, &prefix.valid);
+    let seg = m
+        .encode_segment(prefix.embs, &prefix.valid, &positions, None)
+        .unwrap();
+    (m.rotate_segment(&seg).unwrap(), state, noise)
+}
+
 #[test]
 fn bad_inputs_are_typed_errors() {
     let device = Device::flex();
@@ -419,20 +442,7 @@ fn preallocated_suffix_attention_is_bitwise_the_reference() {
     for device in devices() {
         for name in ["pi0", "pi05"] {
             let m = model(name, &device);
-            let (frame, state, noise) = fixture_inputs(name, &device);
-            let prefix = m
-                .embed_frame(
-                    &frame.images,
-                    &frame.image_masks,
-                    &frame.tokens,
-                    &frame.token_masks,
-                )
-                .unwrap();
-            let positions = positions_after(0, &prefix.valid);
-            let seg = m
-                .encode_segment(prefix.embs, &prefix.valid, &positions, None)
-                .unwrap();
-            let ctx = m.rotate_segment(&seg).unwrap();
+            let (ctx, state, noise) = fixture_context(&m, name, &device);
             let first = ctx.num_valid();
             let reference = values(
                 m.denoise_step(&noise, 0.4, state.as_ref(), &ctx, first)
@@ -501,22 +511,8 @@ fn precomputed_modulations_are_bitwise_the_step_that_makes_them() {
     let device = Device::flex();
     for name in ["pi0", "pi05"] {
         let m = model(name, &device);
-        let (frame, state, noise) = fixture_inputs(name, &device);
-        let prefix = m
-            .embed_frame(
-                &frame.images,
-                &frame.image_masks,
-                &frame.tokens,
-                &frame.token_masks,
-            )
-            .unwrap();
-        let first = count_valid(&prefix.valid);
-        let positions = positions_after(0, &prefix.valid);
-        let seg = m
-            .encode_segment(prefix.embs.clone(), &prefix.valid, &positions, None)
-            .unwrap();
-        let ctx = m.rotate_segment(&seg).unwrap();
-        let made = m.step_constants(0.3, first).unwrap();
+        let (ctx, state, noise) = fixture_context(&m, name, &device);
+        let made = m.step_constants(0.3, ctx.num_valid()).unwrap();
         let layers = m.config().arch.expert_gemma.depth;
         let want = if name == "pi05" { 2 * layers + 1 } else { 0 };
         assert_eq!(made.modulations.len(), want, "{name}");

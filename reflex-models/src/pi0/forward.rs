@@ -610,12 +610,23 @@ impl SuffixAttention for ConcatAttention<'_> {
             })?;
         let k = Tensor::cat(vec![ctx.k.clone(), k], 0);
         let v = Tensor::cat(vec![ctx.v.clone(), v], 0);
-        Ok(dynamic_attention(
-            q.unsqueeze_dim(0),
-            k.unsqueeze_dim(0),
-            v.unsqueeze_dim(0),
-            Some(&self.mask),
-        )?
-        .squeeze_dim::<3>(0))
+        attend_rows(q, k, v, &self.mask)
     }
+}
+
+/// The suffix's queries `[S, H, hd]` over keys and values `[T, kvh, hd]` under `mask`
+/// `[1, 1, S, T]` (one batch element), through [`dynamic_attention`]; `[S, H, hd]`.
+pub(crate) fn attend_rows(
+    q: Tensor<3>,
+    k: Tensor<3>,
+    v: Tensor<3>,
+    mask: &Tensor<4, Bool>,
+) -> Result<Tensor<3>> {
+    Ok(dynamic_attention(
+        q.unsqueeze_dim(0),
+        k.unsqueeze_dim(0),
+        v.unsqueeze_dim(0),
+        Some(mask),
+    )?
+    .squeeze_dim::<3>(0))
 }

@@ -20,6 +20,7 @@ use super::gather::{dynamic_plan, write_dynamic};
 use super::report::{ActTiming, Chunk, MemoryReport, Observed, PolicyStats};
 use super::window::{Frame, StoredFrame, causal_drift};
 use super::{ModelGeometry, Strategy, StreamConfig, StreamingModel};
+use crate::pi0::forward::attend_rows;
 use crate::pi0::{
     Context, FrameInputs, LayerKv, Noise, SegmentKv, StepConstants, SuffixAttention, euler_times,
 };
@@ -937,23 +938,6 @@ struct MergedAttention<'a> {
     dynamic: Option<&'a DynamicRowsPlan<GatherPlan>>,
 }
 
-impl MergedAttention<'_> {
-    fn attend_merged(
-        &self,
-        q: Tensor<3>,
-        mk: Tensor<3>,
-        mv: Tensor<3>,
-    ) -> crate::Result<Tensor<3>> {
-        Ok(reflex_kernels::dynamic_attention(
-            q.unsqueeze_dim(0),
-            mk.unsqueeze_dim(0),
-            mv.unsqueeze_dim(0),
-            Some(&self.mask),
-        )?
-        .squeeze_dim::<3>(0))
-    }
-}
-
 impl SuffixAttention for MergedAttention<'_> {
     fn attend_unrotated(
         &mut self,
@@ -975,7 +959,7 @@ impl SuffixAttention for MergedAttention<'_> {
             }
             st.cache.merged_kv(layer)?
         };
-        self.attend_merged(q, mk, mv)
+        attend_rows(q, mk, mv, &self.mask)
     }
 
     fn attend(
@@ -996,6 +980,6 @@ impl SuffixAttention for MergedAttention<'_> {
             }
             st.cache.merged_kv(layer)?
         };
-        self.attend_merged(q, mk, mv)
+        attend_rows(q, mk, mv, &self.mask)
     }
 }
