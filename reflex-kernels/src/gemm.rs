@@ -80,10 +80,11 @@ pub fn matmul(
 }
 
 /// Fewest rows [`linear`] hands to cuBLASLt by default (with [`crate::set_cublaslt`] on;
-/// [`crate::set_cublaslt_min_rows`] sets another). Below, the
-/// tensor-core GEMM's 64-row split-K tile runs: on the expert's 50-51 rows it was the faster one,
-/// Pi0 N=1's 10-step loop 10.82 ms against 12.38 ms with cuBLASLt, while cuBLASLt made the frame
-/// encode 2.2× faster (H100, 2026-12-13, same machine; bench/gpu/RESULTS.md §0000).
+/// [`crate::set_cublaslt_min_rows`] sets another). Below, the tensor-core GEMM's 64-row split-K
+/// tile runs the expert's 50-51 rows. The rule came from a loop that measured slower with
+/// cuBLASLt; that turned out to be CUPTI left attached after the stream probe, now detached. With
+/// it detached, cuBLASLt for every row measured 1.02× faster on the loop in one run (H100,
+/// bench/gpu/RESULTS.md §00000): too small to change the default on before a repeat.
 pub const CUBLASLT_MIN_ROWS: usize = 65;
 
 /// `lin.forward(x)`, the models' every projection.

@@ -169,8 +169,8 @@ fn probe(client: &Client) -> Result<usize, CublasReason> {
     // SAFETY: `sub` is a live subscriber; after this no callback runs.
     unsafe { (cupti.unsubscribe)(sub) };
     // Detach CUPTI from the process: with it attached (subscriber gone or not), the loop's
-    // graph replay measured ~15% slower on an H100 (bench/gpu/RESULTS.md). A later CUPTI call
-    // (another thread's probe, under PROBING) attaches it again.
+    // graph replay ran 1.17x slower on an H200 (bench/gpu/RESULTS.md §00000). A later CUPTI
+    // call (another thread's probe, under PROBING) attaches it again.
     if let Some(finalize) = cupti.finalize
         && std::env::var(FINALIZE_ENV).map_or(true, |v| v != "0")
     {
