@@ -210,9 +210,7 @@ impl DecoderNorm {
             )),
         }
     }
-}
 
-impl DecoderNorm {
     /// The (gated) residual `x + y·gate` and this norm of the sum: (the sum, the normed sum, the
     /// norm's gate). One fused kernel on CUDA for a plain RMSNorm with f32 statistics after an
     /// ungated residual ([`reflex_kernels::residual_rms_norm`]) and for an adaptive norm with its

@@ -371,23 +371,26 @@ impl PiModel {
         state: Option<&Tensor<1>>,
     ) -> Result<Suffix> {
         let time = self.time_embedding(t)?.cast(self.dtype);
-        self.embed_suffix_timed(x_t, time, state)
+        Ok(Suffix {
+            embs: self.embed_suffix_timed(x_t, time.clone(), state)?,
+            cond: self.head.condition(time),
+        })
     }
 
-    /// [`PiModel::embed_suffix`] with the time embedding already made (`[1, expert_width]` in
-    /// the compute dtype, [`StepConstants::time`]).
+    /// [`PiModel::embed_suffix`]'s embeddings with the time embedding already made
+    /// (`[1, expert_width]` in the compute dtype, [`StepConstants::time`]).
     fn embed_suffix_timed(
         &self,
         x_t: &Tensor<2>,
         time: Tensor<2>,
         state: Option<&Tensor<1>>,
-    ) -> Result<Suffix> {
+    ) -> Result<Tensor<2>> {
         let a = &self.config.arch;
         check_x_t(x_t, a.chunk_size, a.max_action_dim)?;
         let state = self.state_row(state)?;
         Ok(self
             .head
-            .embed_suffix(x_t.clone().cast(self.dtype), time, state))
+            .embed_tokens(x_t.clone().cast(self.dtype), time, state))
     }
 
     /// What a denoising step at `t` reads besides `x_t`, the state and the context: the time
@@ -480,7 +483,14 @@ impl PiModel {
         state: Option<&Tensor<1>>,
         attend: &mut dyn SuffixAttention,
     ) -> Result<Tensor<2>> {
-        let Suffix { embs, cond } = self.embed_suffix_timed(x_t, c.time.clone(), state)?;
+        let embs = self.embed_suffix_timed(x_t, c.time.clone(), state)?;
+        // PI0.5: the condition only feeds norms whose modulations were not made beforehand
+        // (activation-dtype statistics), so a step with them skips the time MLP.
+        let cond = if c.modulations.is_empty() {
+            self.head.condition(c.time.clone())
+        } else {
+            None
+        };
         let (cos, sin) = (&c.cos, &c.sin);
         let expert = &self.paligemma_with_expert.gemma_expert;
         let layers = &expert.layers;

@@ -96,6 +96,23 @@ impl PiHead {
         time_emb: Tensor<2>,
         state: Option<Tensor<2>>,
     ) -> Suffix {
+        Suffix {
+            embs: self.embed_tokens(x_t, time_emb.clone(), state),
+            cond: self.condition(time_emb),
+        }
+    }
+
+    /// The suffix embeddings alone ([`PiHead::embed_suffix`] without the condition): PI0 mixes
+    /// the time into the action tokens, PI0.5 projects the actions only.
+    ///
+    /// # Shapes
+    /// - as [`PiHead::embed_suffix`] → `[S, width]`
+    pub fn embed_tokens(
+        &self,
+        x_t: Tensor<2>,
+        time_emb: Tensor<2>,
+        state: Option<Tensor<2>>,
+    ) -> Tensor<2> {
         match self {
             Self::Pi0(h) => {
                 let actions = linear(&h.action_in_proj, x_t);
@@ -103,16 +120,12 @@ impl PiHead {
                 let time = time_emb.expand([n, w]);
                 let mixed = linear(&h.action_time_mlp_in, Tensor::cat(vec![actions, time], 1));
                 let actions = linear(&h.action_time_mlp_out, silu(mixed));
-                let embs = match state {
+                match state {
                     Some(s) => Tensor::cat(vec![linear(&h.state_proj, s), actions], 0),
                     None => actions,
-                };
-                Suffix { embs, cond: None }
+                }
             }
-            Self::Pi05(h) => Suffix {
-                embs: linear(&h.action_in_proj, x_t),
-                cond: self.condition(time_emb),
-            },
+            Self::Pi05(h) => linear(&h.action_in_proj, x_t),
         }
     }
 
