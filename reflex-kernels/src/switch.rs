@@ -12,6 +12,9 @@ static TENSOR_CORES: AtomicBool = AtomicBool::new(true);
 static CUBLASLT: AtomicBool = AtomicBool::new(true);
 static ATTN_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_CTAS_PER_SM);
 static CUBLASLT_MIN_ROWS: AtomicUsize = AtomicUsize::new(crate::CUBLASLT_MIN_ROWS);
+static ATTN_PART16: AtomicBool = AtomicBool::new(false);
+static ATTN_CHAINS4: AtomicBool = AtomicBool::new(false);
+static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(false);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
@@ -88,6 +91,43 @@ pub fn set_attention_min_keys(keys: usize) {
 /// The attention planner's fewest keys per split (see [`set_attention_min_keys`]).
 pub fn attention_min_keys() -> usize {
     ATTN_MIN_KEYS.load(Ordering::Relaxed)
+}
+
+/// Whether the tensor-core attention stores its split partials normalised in the operand type
+/// (bf16/f16) instead of f32, halving what the combine reads and the splits write (off by
+/// default). An A/B knob (`reflex bench --attn-partials-16bit`); on, each split's output is
+/// rounded to the operand type once before the combine weighs it.
+pub fn set_attention_partials_16bit(enabled: bool) {
+    ATTN_PART16.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the attention partials are 16-bit (see [`set_attention_partials_16bit`]).
+pub fn attention_partials_16bit() -> bool {
+    ATTN_PART16.load(Ordering::Relaxed)
+}
+
+/// Whether the tensor-core attention accumulates each tile's scores in four independent mma
+/// chains instead of two (off by default; more registers, less waiting on mma latency). An A/B
+/// knob (`reflex bench --attn-s-chains4`); the scores' f32 sum order changes with it.
+pub fn set_attention_s_chains4(enabled: bool) {
+    ATTN_CHAINS4.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the attention's scores run in four mma chains (see [`set_attention_s_chains4`]).
+pub fn attention_s_chains4() -> bool {
+    ATTN_CHAINS4.load(Ordering::Relaxed)
+}
+
+/// Whether the tensor-core attention runs its double-buffered kernel (half of Q in registers, two
+/// K/V slots, one barrier per tile) where the head dim pads to 128 or more (off by default). An
+/// A/B knob (`reflex bench --attn-double-buffer`); the arithmetic per tile is the same.
+pub fn set_attention_double_buffer(enabled: bool) {
+    ATTN_DOUBLE_BUFFER.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the attention runs double-buffered (see [`set_attention_double_buffer`]).
+pub fn attention_double_buffer() -> bool {
+    ATTN_DOUBLE_BUFFER.load(Ordering::Relaxed)
 }
 
 /// Self-test aid: while on, every output a kernel allocates is filled with NaN before the

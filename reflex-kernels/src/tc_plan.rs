@@ -223,6 +223,16 @@ pub struct TcAttentionPlan {
     pub splits: usize,
     /// f16 operands (bf16 otherwise).
     pub f16: bool,
+    /// Split partials stored normalised in the operand type rather than f32: half the bytes
+    /// the combine reads ([`crate::set_attention_partials_16bit`]).
+    pub part16: bool,
+    /// S = Q·Kᵀ accumulated in four independent mma chains rather than two
+    /// ([`crate::set_attention_s_chains4`]).
+    pub chains4: bool,
+    /// The double-buffered kernel (`reflex_attn_tc_db`: half of Q in registers, two K/V slots,
+    /// one barrier per tile; [`crate::set_attention_double_buffer`]); only for padded head dims
+    /// of 128 and up.
+    pub double_buffer: bool,
 }
 
 impl TcAttentionPlan {
@@ -267,7 +277,39 @@ impl TcAttentionPlan {
             per_split,
             splits: tk.div_ceil(per_split),
             f16,
+            part16: false,
+            chains4: false,
+            double_buffer: false,
         })
+    }
+
+    /// The same plan on the double-buffered kernel (`true`, where the head dim pads to 128 or
+    /// more; otherwise it stays on the single-buffered one) or the single-buffered one.
+    pub fn with_double_buffer(self, double_buffer: bool) -> Self {
+        let fits = self.head_dim.next_multiple_of(64) >= 128;
+        Self {
+            double_buffer: double_buffer && fits,
+            ..self
+        }
+    }
+
+    /// The partial kernel's entry point in `attention_tc.cu`.
+    pub fn entry(&self) -> &'static str {
+        if self.double_buffer {
+            "reflex_attn_tc_db"
+        } else {
+            "reflex_attn_tc"
+        }
+    }
+
+    /// The same plan with S in four mma chains (`true`) or two.
+    pub fn with_chains4(self, chains4: bool) -> Self {
+        Self { chains4, ..self }
+    }
+
+    /// The same plan with its split partials in the operand type (`true`) or f32.
+    pub fn with_part16(self, part16: bool) -> Self {
+        Self { part16, ..self }
     }
 
     /// `(token, head)` rows of one KV head's group.
@@ -290,7 +332,13 @@ impl TcAttentionPlan {
         if self.splits == 1 {
             return 0;
         }
-        self.splits * self.batch * self.kv_heads * self.rows() * (self.head_dim + 2)
+        // 16-bit partials: two per f32 element (head dims are multiples of 8).
+        let acc = if self.part16 {
+            self.head_dim / 2
+        } else {
+            self.head_dim
+        };
+        self.splits * self.batch * self.kv_heads * self.rows() * (acc + 2)
     }
 
     /// The combine kernel's grid (256 threads, four head-dim elements each).
@@ -325,6 +373,8 @@ impl TcAttentionPlan {
             ("PER", self.per_split),
             ("SPLITS", self.splits),
             ("F16", self.f16 as usize),
+            ("PART16", self.part16 as usize),
+            ("CHAINS4", self.chains4 as usize),
         ];
         for (k, v) in values {
             text += &format!("#define {k} {v}\n");
@@ -465,6 +515,11 @@ mod tests {
             "{ctas} CTAs for {slots} slots"
         );
         assert_eq!(p.partial_len(), p.splits * 408 * 258);
+        assert_eq!(p.entry(), "reflex_attn_tc");
+        assert_eq!(p.clone().with_double_buffer(true).entry(), "reflex_attn_tc_db");
+        let half = p.clone().with_part16(true);
+        assert_eq!(half.partial_len(), p.splits * 408 * 130);
+        assert!(half.defines().contains("#define PART16 1\n"));
         assert_eq!(pi0_attention(40).partial_len(), 0);
     }
 
@@ -475,6 +530,12 @@ mod tests {
             TcAttentionPlan::new(d, s, None, false, 264, ATTN_MIN_KEYS_PER_SPLIT)
         };
         assert!(plan([1, 4, 9, 4, 2, 64], s).is_some());
+        // Head dims that pad to 64 stay on the single-buffered kernel (Q's halves too narrow).
+        let narrow = plan([1, 4, 9, 4, 2, 64], s).unwrap().with_double_buffer(true);
+        assert!(!narrow.double_buffer);
+        assert_eq!(narrow.entry(), "reflex_attn_tc");
+        let padded = plan([1, 4, 9, 4, 2, 72], s).unwrap().with_double_buffer(true);
+        assert_eq!(padded.entry(), "reflex_attn_tc_db");
         assert!(
             plan([1, 4, 9, 4, 2, 72], s).is_some(),
             "SigLIP's 72, padded"

@@ -79,6 +79,18 @@ pub struct BenchArgs {
     /// more partials to combine. An A/B knob for the planner, like `--attn-ctas-per-sm`.
     #[arg(long, value_parser = clap::value_parser!(u16).range(16..=4096))]
     pub attn_min_keys: Option<u16>,
+    /// Store the tensor-core attention's key-split partials normalised in bf16/f16 instead of
+    /// f32: half the bytes between the splits and their combine. An A/B knob.
+    #[arg(long)]
+    pub attn_partials_16bit: bool,
+    /// Accumulate the tensor-core attention's scores in four mma chains instead of two (more
+    /// registers, less waiting on each mma). An A/B knob.
+    #[arg(long)]
+    pub attn_s_chains4: bool,
+    /// Run the tensor-core attention's double-buffered kernel (half of Q in registers, two K/V
+    /// slots, one barrier per tile). An A/B knob.
+    #[arg(long)]
+    pub attn_double_buffer: bool,
     /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
@@ -261,6 +273,12 @@ pub struct BenchReport {
     pub attn_ctas_per_sm: usize,
     /// The attention planner's fewest keys per split (`--attn-min-keys`).
     pub attn_min_keys: usize,
+    /// Whether the attention's split partials were 16-bit (`--attn-partials-16bit`).
+    pub attn_partials_16bit: bool,
+    /// Whether the attention's scores ran in four mma chains (`--attn-s-chains4`).
+    pub attn_s_chains4: bool,
+    /// Whether the attention ran double-buffered (`--attn-double-buffer`).
+    pub attn_double_buffer: bool,
 }
 
 /// Runs the command.
@@ -312,6 +330,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     if let Some(n) = args.attn_min_keys {
         reflex_kernels::set_attention_min_keys(n.into());
     }
+    reflex_kernels::set_attention_partials_16bit(args.attn_partials_16bit);
+    reflex_kernels::set_attention_s_chains4(args.attn_s_chains4);
+    reflex_kernels::set_attention_double_buffer(args.attn_double_buffer);
     let (setup, model) = match &args.random {
         Some(name) => Setup::random(name, args.weights_seed, &device, args.dtype)?,
         None => {
@@ -507,6 +528,9 @@ fn go<M: StreamingModel + 'static>(
         gemm: crate::stream::gemm_library(),
         attn_ctas_per_sm: reflex_kernels::attention_ctas_per_sm(),
         attn_min_keys: reflex_kernels::attention_min_keys(),
+        attn_partials_16bit: reflex_kernels::attention_partials_16bit(),
+        attn_s_chains4: reflex_kernels::attention_s_chains4(),
+        attn_double_buffer: reflex_kernels::attention_double_buffer(),
     })
 }
 

@@ -48,6 +48,10 @@ pub struct SelftestArgs {
     /// Check the plain burn ops on the device instead of reflex-kernels' fused kernels.
     #[arg(long)]
     pub unfused: bool,
+    /// Run the third stream plain too (no loop or encode graph), and expect no replays: tells a
+    /// failure of the recording apart from one of the kernels.
+    #[arg(long)]
+    pub no_capture: bool,
     /// Also write the rows as JSON to this file.
     #[arg(long, value_name = "PATH")]
     pub json: Option<std::path::PathBuf>,
@@ -122,6 +126,11 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
             let t0 = Instant::now();
             let (_, model) = Setup::random(arch, args.seed, &device, Some(dtype))?;
             let got = model.sample(&frame(&device), &state, args.seed)?;
+            io.note(format!(
+                "selftest: {arch} ({}): chunk done in {:.1} s; streams next",
+                dtype.name(),
+                t0.elapsed().as_secs_f64()
+            ));
             let chunk_max_abs = got
                 .iter()
                 .zip(&want)
@@ -131,8 +140,8 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
                     |m, d| if d.is_nan() { f64::NAN } else { m.max(d.abs()) },
                 );
             let (stream_max_abs, capture) = match model {
-                AnyModel::Pi(m) => stream_diffs(Arc::new(m), &setup, &tokens, args.seed)?,
-                AnyModel::SmolVla(m) => stream_diffs(Arc::new(m), &setup, &tokens, args.seed)?,
+                AnyModel::Pi(m) => stream_diffs(Arc::new(m), &setup, &tokens, args, io)?,
+                AnyModel::SmolVla(m) => stream_diffs(Arc::new(m), &setup, &tokens, args, io)?,
             };
             let tolerance = match dtype {
                 DtypeArg::F32 => args.tol_f32,
@@ -143,7 +152,7 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
             // On a GPU the loop must really be a graph, replayed for the later chunks.
             // burn-ndarray never reports a buffer unique, so every merge counts as a moved
             // buffer there and the loop is never recorded (StreamConfig::capture_loop).
-            let (want_replays, want_encodes) = if args.device == DeviceArg::Ndarray {
+            let (want_replays, want_encodes) = if args.device == DeviceArg::Ndarray || args.no_capture {
                 (0, 0)
             } else {
                 (CAPTURE_REPLAYS, ENCODE_REPLAYS)
@@ -152,6 +161,7 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
                 && capture.replays == want_replays
                 && capture.encode_replays == want_encodes
                 && (args.device != DeviceArg::Cuda
+                    || args.no_capture
                     || (capture.graph == Some(true) && capture.encode_graph == Some(true)));
             rows.push(SelftestRow {
                 arch: arch.clone(),
@@ -212,19 +222,25 @@ const ENCODE_REPLAYS: u64 = (STREAM_CHUNKS - 1) as u64;
 
 /// On the device, over a wrapping window: max |Reflex − Standard| (plain loops), and Reflex
 /// with its loop and frame encodes captured ([`StreamConfig::capture_loop`],
-/// [`StreamConfig::capture_observe`]) against the same plain Reflex.
+/// [`StreamConfig::capture_observe`]; plain with `--no-capture`) against the same plain Reflex.
+/// Notes each chunk's phases, so a run that stops making progress says where.
 fn stream_diffs<M: StreamingModel + 'static>(
     model: Arc<M>,
     s: &Setup,
     tokens: &[u32],
-    seed: u64,
+    args: &SelftestArgs,
+    io: &mut Io<'_>,
 ) -> Result<(f64, CaptureDiff)> {
+    let seed = args.seed;
+    let capture = !args.no_capture;
     let frame_len = model.frame_len(s.cameras, tokens.len());
     let config = StreamConfig::new(2, 0, frame_len);
     let mut lock = Lockstep::new(&model, config, &[Strategy::Standard, Strategy::Reflex])?;
     let captured = StreamingPolicy::new(
         Arc::clone(&model),
-        config.with_capture_loop(true).with_capture_observe(true),
+        config
+            .with_capture_loop(capture)
+            .with_capture_observe(capture),
     )?;
     let device = model.device().clone();
     let mut max_abs = 0f64;
@@ -233,7 +249,9 @@ fn stream_diffs<M: StreamingModel + 'static>(
         let state = s.state(model.as_ref(), k);
         let noise = Noise::Seeded(seed + k as u64);
         lock.step(&inputs, k as u64, state.as_ref(), &noise, false)?;
+        io.note(format!("selftest:   chunk {k}: Reflex and Standard done; third stream (capture {capture})"));
         captured.observe(Frame::new(inputs, k as u64))?;
+        io.note(format!("selftest:   chunk {k}: observed"));
         let got = host(captured.act(state.as_ref(), noise.clone())?.actions)?;
         let plain = lock.last_actions(1).unwrap_or_default();
         max_abs = got

@@ -746,6 +746,11 @@ fn attention(
             sms * crate::attention_ctas_per_sm(),
             crate::attention_min_keys(),
         )
+        .map(|p| {
+            p.with_part16(crate::attention_partials_16bit())
+                .with_chains4(crate::attention_s_chains4())
+                .with_double_buffer(crate::attention_double_buffer())
+        })
     {
         let out = empty_like(&q, vec![b, tq, h, hd], q.dtype);
         let partials = (plan.splits > 1).then(|| workspace(&q, plan.partial_len()).handle);

@@ -12,7 +12,8 @@
 //! autotuned matmul and cubek's default strategy (burn without `autotune`); `kernels_torch.py`
 //! times `torch.matmul` (cuBLAS) on the same shapes.
 //!
-//! Usage: `kernel-bench [--json PATH] [--md PATH] [--reps N] [--iters N] [--only gemm|kernels]`
+//! Usage: `kernel-bench [--json PATH] [--md PATH] [--reps N] [--iters N]
+//! [--only gemm|kernels|attention]` (`attention`: the loop's attention rows alone, bf16)
 
 mod shared;
 
@@ -134,6 +135,97 @@ impl Bench {
                 // cuBLASLt did not load: the status line at the end says which).
                 self.rows
                     .push(("gemm_cublaslt".into(), shape, dtype, lt, tc));
+            }
+        }
+    }
+
+    /// The loop's attention at Pi0's shapes over 1, 4 and 10 frames: the tensor-core kernel
+    /// (f32 partials and 16-bit ones) and the FFMA kernel it replaced.
+    fn attention(&mut self, dtype: DType) {
+        for frames in [1usize, 4, 10] {
+            let tk = frames * FRAME + DYN;
+            let qkv = self.t([1, DYN, HEADS + 2, HEAD_DIM], 1.0, dtype);
+            let q = qkv.narrow(2, 0, HEADS);
+            let k = self.t([1, tk, 1, HEAD_DIM], 1.0, dtype);
+            let v = self.t([1, tk, 1, HEAD_DIM], 1.0, dtype);
+            let mask = mask_tensor(&pi0_allow(frames, 6), DYN, tk, &self.device.clone());
+            self.pair(
+                "attention",
+                format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] × {tk} keys"),
+                dtype,
+                || {
+                    reflex_kernels::dynamic_attention(q.clone(), k.clone(), v.clone(), Some(&mask))
+                        .unwrap()
+                },
+                || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
+            );
+            if dtype != DType::F32 {
+                // The split partials in bf16/f16 instead of f32, same inputs.
+                self.pair(
+                    "attention_part16",
+                    format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] × {tk} keys"),
+                    dtype,
+                    || {
+                        reflex_kernels::set_attention_partials_16bit(true);
+                        let y = reflex_kernels::dynamic_attention(
+                            q.clone(),
+                            k.clone(),
+                            v.clone(),
+                            Some(&mask),
+                        );
+                        reflex_kernels::set_attention_partials_16bit(false);
+                        y.unwrap()
+                    },
+                    || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
+                );
+                // The kernel's other variants: (16-bit partials, four S chains, double buffer).
+                for (label, part16, chains4, db) in [
+                    ("attention_chains4", false, true, false),
+                    ("attention_c4_p16", true, true, false),
+                    ("attention_db", false, false, true),
+                    ("attention_db_p16", true, false, true),
+                ] {
+                    self.pair(
+                        label,
+                        format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] × {tk} keys"),
+                        dtype,
+                        || {
+                            reflex_kernels::set_attention_s_chains4(chains4);
+                            reflex_kernels::set_attention_partials_16bit(part16);
+                            reflex_kernels::set_attention_double_buffer(db);
+                            let y = reflex_kernels::dynamic_attention(
+                                q.clone(),
+                                k.clone(),
+                                v.clone(),
+                                Some(&mask),
+                            );
+                            reflex_kernels::set_attention_s_chains4(false);
+                            reflex_kernels::set_attention_partials_16bit(false);
+                            reflex_kernels::set_attention_double_buffer(false);
+                            y.unwrap()
+                        },
+                        || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
+                    );
+                }
+                // The FFMA flash-decoding kernel the tensor-core one replaces, same inputs.
+                self.pair(
+                    "attention_ffma",
+                    format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] × {tk} keys"),
+                    dtype,
+                    || {
+                        let was = reflex_kernels::tensor_cores_enabled();
+                        reflex_kernels::set_tensor_cores(false);
+                        let y = reflex_kernels::dynamic_attention(
+                            q.clone(),
+                            k.clone(),
+                            v.clone(),
+                            Some(&mask),
+                        );
+                        reflex_kernels::set_tensor_cores(was);
+                        y.unwrap()
+                    },
+                    || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
+                );
             }
         }
     }
@@ -276,45 +368,7 @@ impl Bench {
         );
         self.rows
             .push(("merge_gather".into(), shape, dtype, fused, sep));
-        for frames in [1usize, 4, 10] {
-            let tk = frames * FRAME + DYN;
-            let qkv = self.t([1, DYN, HEADS + 2, HEAD_DIM], 1.0, dtype);
-            let q = qkv.narrow(2, 0, HEADS);
-            let k = self.t([1, tk, 1, HEAD_DIM], 1.0, dtype);
-            let v = self.t([1, tk, 1, HEAD_DIM], 1.0, dtype);
-            let mask = mask_tensor(&pi0_allow(frames, 6), DYN, tk, &self.device.clone());
-            self.pair(
-                "attention",
-                format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] × {tk} keys"),
-                dtype,
-                || {
-                    reflex_kernels::dynamic_attention(q.clone(), k.clone(), v.clone(), Some(&mask))
-                        .unwrap()
-                },
-                || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
-            );
-            if dtype != DType::F32 {
-                // The FFMA flash-decoding kernel the tensor-core one replaces, same inputs.
-                self.pair(
-                    "attention_ffma",
-                    format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] × {tk} keys"),
-                    dtype,
-                    || {
-                        let was = reflex_kernels::tensor_cores_enabled();
-                        reflex_kernels::set_tensor_cores(false);
-                        let y = reflex_kernels::dynamic_attention(
-                            q.clone(),
-                            k.clone(),
-                            v.clone(),
-                            Some(&mask),
-                        );
-                        reflex_kernels::set_tensor_cores(was);
-                        y.unwrap()
-                    },
-                    || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
-                );
-            }
-        }
+        self.attention(dtype);
         let lin = |b: &mut Self, i: usize, o: usize| Linear {
             weight: Param::from_tensor(b.t([i, o], 0.03, dtype)),
             bias: None,
@@ -360,7 +414,7 @@ impl Bench {
 
 fn main() {
     let (mut json, mut md, mut reps, mut iters) = (None, None, 31usize, 20usize);
-    let (mut kernels, mut gemm) = (true, true);
+    let (mut kernels, mut gemm, mut attention_only) = (true, true, false);
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -371,7 +425,8 @@ fn main() {
             "--only" => match args.next().as_deref() {
                 Some("gemm") => kernels = false,
                 Some("kernels") => gemm = false,
-                _ => panic!("--only gemm|kernels"),
+                Some("attention") => (gemm, attention_only) = (false, true),
+                _ => panic!("--only gemm|kernels|attention"),
             },
             other => panic!("unknown argument {other}"),
         }
@@ -387,6 +442,13 @@ fn main() {
         rows: Vec::new(),
     };
     for dtype in [DType::BF16, DType::F32] {
+        if attention_only {
+            if dtype == DType::BF16 {
+                println!("== bf16 ==");
+                bench.attention(dtype);
+            }
+            continue;
+        }
         println!("== {} ==", dtype_name(dtype));
         // A panic (a kernel that fails to compile or launch) ends this dtype's rows, not the run.
         if kernels

@@ -740,8 +740,31 @@ impl Suite {
             );
             // The same mask laid out once for many calls (what the loop's plan holds).
             let prepared = reflex_kernels::attention_mask(mask.clone());
-            let got_prepared =
-                host(reflex_kernels::dynamic_attention(q, k, v, Some(&prepared)).unwrap());
+            let got_prepared = host(
+                reflex_kernels::dynamic_attention(q.clone(), k.clone(), v.clone(), Some(&prepared))
+                    .unwrap(),
+            );
+            // The kernel's variants: split partials in the operand type
+            // (`set_attention_partials_16bit`), the scores in four mma chains
+            // (`set_attention_s_chains4`).
+            let variant = |part16: bool, chains4: bool, db: bool| {
+                attention_variant(part16, chains4, db, || {
+                    reflex_kernels::dynamic_attention(
+                        q.clone(),
+                        k.clone(),
+                        v.clone(),
+                        Some(&prepared),
+                    )
+                    .map(host)
+                })
+                .unwrap()
+            };
+            let variants = [
+                ("16-bit partials", variant(true, false, false)),
+                ("four S chains", variant(false, true, false)),
+                ("double-buffered", variant(false, false, true)),
+                ("double-buffered, 16-bit partials", variant(true, false, true)),
+            ];
             let qd: Vec<f32> = qv
                 .chunks((HEADS + 2) * HEAD_DIM)
                 .flat_map(|r| r[..HEADS * HEAD_DIM].to_vec())
@@ -779,6 +802,17 @@ impl Suite {
                 &want,
                 true,
             );
+            for (label, got) in &variants {
+                self.record(
+                    "dynamic_attention",
+                    format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] over {tk} keys, {label}"),
+                    dtype,
+                    got,
+                    &r,
+                    &want,
+                    true,
+                );
+            }
         }
         // Odd cases: GQA, per-batch masks with an empty row, hd 64, 128 and 72, no mask, and the
         // prefix shapes.
@@ -800,6 +834,11 @@ impl Suite {
             let mask =
                 Tensor::<4, Bool>::from_data(TensorData::new(out_mask, [b, 1, tq, tk]), &dev);
             let m = masked.then_some(&mask);
+            // The double-buffered kernel too (head dims that pad to 128 or more take it).
+            let got_db = attention_variant(false, false, true, || {
+                reflex_kernels::dynamic_attention(q.clone(), k.clone(), v.clone(), m).map(host)
+            })
+            .unwrap();
             let got = host(reflex_kernels::dynamic_attention(q, k, v, m).unwrap());
             let r = host(reference::attention(
                 f32_tensor(&qv, [b, tq, h, hd], &dev),
@@ -819,6 +858,15 @@ impl Suite {
                 format!("[{b}, {tq}, {h}/{kvh}, {hd}] {tk} keys mask {masked}"),
                 dtype,
                 &got,
+                &r,
+                &want,
+                true,
+            );
+            self.record(
+                "dynamic_attention",
+                format!("[{b}, {tq}, {h}/{kvh}, {hd}] {tk} keys mask {masked}, double-buffered"),
+                dtype,
+                &got_db,
                 &r,
                 &want,
                 true,
@@ -1165,4 +1213,16 @@ fn gemm_group(cublas: bool, rows: usize) -> &'static str {
         (true, _) => "linear (cuBLASLt did not run: tensor-core)",
         (false, _) => "linear tensor-core",
     }
+}
+
+/// Runs `f` with the attention kernel's variant switches set, then restores the defaults (off).
+fn attention_variant<T>(part16: bool, chains4: bool, db: bool, f: impl FnOnce() -> T) -> T {
+    reflex_kernels::set_attention_partials_16bit(part16);
+    reflex_kernels::set_attention_s_chains4(chains4);
+    reflex_kernels::set_attention_double_buffer(db);
+    let y = f();
+    reflex_kernels::set_attention_partials_16bit(false);
+    reflex_kernels::set_attention_s_chains4(false);
+    reflex_kernels::set_attention_double_buffer(false);
+    y
 }

@@ -13,13 +13,15 @@
 // multiple of 64: the tiles' width, zero-filled past HD), G, TQ, TK, KVH (KV heads), the
 // element strides of q (QS0 QS1 QS2: batch, token, head) and of k and v (KS*, VS*), HAS_MASK,
 // MASK_T (its element type), MASK_BS (its batch stride, 0 = one mask for all), PER (keys per
-// split), SPLITS, F16 (0 = bf16). Head rows must be 16-byte aligned (the host checks).
+// split), SPLITS, F16 (0 = bf16), PART16 (1: the split partials are stored normalised in the
+// operand type, half the bytes of f32), CHAINS4 (1: S in four mma chains, not two). Head rows
+// must be 16-byte aligned (the host checks).
 
 #if !defined(HD) || !defined(HDP) || !defined(G) || !defined(TQ) || !defined(TK) || \
     !defined(KVH) || !defined(BATCH) || !defined(QS0) || !defined(QS1) || !defined(QS2) || \
     !defined(KS0) || !defined(KS1) || !defined(KS2) || !defined(VS0) || !defined(VS1) || \
     !defined(VS2) || !defined(HAS_MASK) || !defined(MASK_T) || !defined(MASK_BS) || \
-    !defined(PER) || !defined(SPLITS) || !defined(F16)
+    !defined(PER) || !defined(SPLITS) || !defined(F16) || !defined(PART16) || !defined(CHAINS4)
 #error "attention_tc.cu: the host defines every parameter (tc_plan.rs)"
 #endif
 
@@ -49,8 +51,162 @@ __device__ __forceinline__ void load_kv(u16* dst, const u16* __restrict__ src, s
     }
 }
 
+// Where the (max, sum) pairs start in `part`: after SPLITS × bkhs × ROWS × HD accumulators,
+// f32, or 16-bit with PART16 (HD is a multiple of 8, so the pairs stay 16-byte aligned).
+__device__ __forceinline__ float* part_ml(float* part, size_t bkhs) {
+    const size_t n = (size_t)SPLITS * bkhs * ROWS * HD;
+#if PART16
+    return (float*)((u16*)part + n);
+#else
+    return part + n;
+#endif
+}
+
+// Columns [c0, c0 + W) of Q's 64 rows of this CTA into `dst` (rows of W elements, swizzled;
+// rows past ROWS and columns past HD zero-filled).
+template <u32 W>
+__device__ __forceinline__ void load_q_cols(u16* dst, const u16* __restrict__ q, u32 b, u32 kh,
+                                            u32 rb, u32 c0, u32 tid) {
+    for (u32 idx = tid; idx < BR * (W / 8); idx += 128) {
+        const u32 r = idx / (W / 8), c = idx % (W / 8), row = rb + r, col = c0 / 8 + c;
+        const bool ok = row < ROWS && col < HD / 8;
+        const u32 tq = ok ? row / G : 0, head = kh * G + (ok ? row % G : 0);
+        const u16* src =
+            q + (ok ? (size_t)b * QS0 + (size_t)tq * QS1 + (size_t)head * QS2 + col * 8 : 0);
+        cp_async16(smem_addr(&dst[r * W + swz(r, c) * 8]), src, ok);
+    }
+}
+
+// This thread's mask bits of the tile at k0: bit j·4 + e for n8 tile j, element e (rows row0
+// for e < 2, row0 + 8 above; keys 2·t4 and 2·t4 + 1). One register, not eight.
+__device__ __forceinline__ u32 tile_mask(const MASK_T* __restrict__ mask, u32 b, u32 row0, u32 k0,
+                                         u32 kend, u32 t4) {
+    u32 bits = 0;
+#pragma unroll
+    for (int j = 0; j < 2; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) {
+            const u32 key = k0 + j * 8 + 2 * t4 + (e & 1);
+            const u32 row = row0 + (e >= 2 ? 8 : 0);
+            const bool masked = row < ROWS && key < kend &&
+                                mask[(size_t)b * MASK_BS + (size_t)(row / G) * TK + key] != 0;
+            bits |= (u32)masked << (j * 4 + e);
+        }
+    return bits;
+}
+
+// Scale, mask, online softmax of one tile's scores (rows g: elements 0,1; g + 8: 2,3): `s` becomes
+// P, and the running max `m`, sum `l` and output `o` are rescaled to the new max.
+__device__ __forceinline__ void online_softmax(float (&s)[2][4], float (&m)[2], float (&l)[2],
+                                               float (&o)[NTO][4], u32 masked,
+                                               u32 k0, u32 kend, u32 t4, float scale) {
+    float mx[2] = {START_MAX, START_MAX};
+#pragma unroll
+    for (int j = 0; j < 2; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) {
+            const u32 key = k0 + j * 8 + 2 * t4 + (e & 1);
+            float val = s[j][e] * scale;
+#if HAS_MASK
+            if ((masked >> (j * 4 + e)) & 1) val = MASKED;
+#endif
+            if (key >= kend) val = -__int_as_float(0x7f800000);
+            s[j][e] = val;
+            mx[e >> 1] = fmaxf(mx[e >> 1], val);
+        }
+    float corr[2];
+#pragma unroll
+    for (int h = 0; h < 2; ++h) {
+        mx[h] = fmaxf(mx[h], __shfl_xor_sync(0xffffffff, mx[h], 1));
+        mx[h] = fmaxf(mx[h], __shfl_xor_sync(0xffffffff, mx[h], 2));
+        const float mn = fmaxf(m[h], mx[h]);
+        corr[h] = __expf(m[h] - mn);
+        m[h] = mn;
+        l[h] *= corr[h];
+    }
+#pragma unroll
+    for (int j = 0; j < 2; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) {
+            const float p = __expf(s[j][e] - m[e >> 1]);
+            s[j][e] = p;
+            l[e >> 1] += p;
+        }
+#pragma unroll
+    for (int j = 0; j < NTO; ++j) {
+        o[j][0] *= corr[0];
+        o[j][1] *= corr[0];
+        o[j][2] *= corr[1];
+        o[j][3] *= corr[1];
+    }
+}
+
+// O += P·V over one tile: P's accumulator layout is the A fragment of an m16k16 tile.
+__device__ __forceinline__ void accumulate_pv(float (&o)[NTO][4], const float (&s)[2][4],
+                                              const u16* sV, u32 lane) {
+    u32 pa[4] = {pack2(s[0][0], s[0][1]), pack2(s[0][2], s[0][3]), pack2(s[1][0], s[1][1]),
+                 pack2(s[1][2], s[1][3])};
+#pragma unroll
+    for (int nj = 0; nj < NTO / 2; ++nj) {
+        u32 vb[4];
+        const u32 r = lane & 15, c = nj * 2 + (lane >> 4);
+        ldsm_x4_t(vb, smem_addr(&sV[r * HDP + swz(r, c) * 8]));
+        mma16816(o[2 * nj], pa, vb[0], vb[1]);
+        mma16816(o[2 * nj + 1], pa, vb[2], vb[3]);
+    }
+}
+
+// The warp's rows out: the split's partial (accumulators or, with PART16, the normalised output;
+// then max and sum) or, without a split, the normalised output itself.
+__device__ __forceinline__ void write_rows(float (&o)[NTO][4], const float (&m)[2], float (&l)[2],
+                                           float* __restrict__ part, u16* __restrict__ out,
+                                           u32 split, u32 bkh, u32 b, u32 kh, u32 row0, u32 t4) {
+#pragma unroll
+    for (int h = 0; h < 2; ++h) {
+        l[h] += __shfl_xor_sync(0xffffffff, l[h], 1);
+        l[h] += __shfl_xor_sync(0xffffffff, l[h], 2);
+    }
+#pragma unroll
+    for (int h = 0; h < 2; ++h) {
+        const u32 row = row0 + 8 * h;
+        if (row >= ROWS) continue;
+#if SPLITS > 1
+        const size_t prow = ((size_t)split * gridDim.z + bkh) * ROWS + row;
+#if PART16
+        // This split's output, normalised (|o / l| ≤ max |v|, so the operand type holds it).
+        const float inv = 1.f / l[h];
+        u32* po = (u32*)((u16*)part + prow * HD);
+#pragma unroll
+        for (int j = 0; j < NTO; ++j)
+            if (j * 8 + 2 * t4 < HD)
+                po[(j * 8 + 2 * t4) / 2] = pack2(o[j][2 * h] * inv, o[j][2 * h + 1] * inv);
+#else
+        float* po = part + prow * HD;
+#pragma unroll
+        for (int j = 0; j < NTO; ++j)
+            if (j * 8 + 2 * t4 < HD)
+                *(float2*)&po[j * 8 + 2 * t4] = make_float2(o[j][2 * h], o[j][2 * h + 1]);
+#endif
+        if (t4 == 0) {
+            float* ml = part_ml(part, gridDim.z) + prow * 2;
+            ml[0] = m[h];
+            ml[1] = l[h];
+        }
+#else
+        const float inv = 1.f / l[h];
+        const u32 tq = row / G, head = kh * G + row % G;
+        u32* dst = (u32*)(out + (((size_t)b * TQ + tq) * (KVH * G) + head) * HD);
+#pragma unroll
+        for (int j = 0; j < NTO; ++j)
+            if (j * 8 + 2 * t4 < HD)
+                dst[(j * 8 + 2 * t4) / 2] = pack2(o[j][2 * h] * inv, o[j][2 * h + 1] * inv);
+#endif
+    }
+}
+
 // grid (split, row block, batch·KVH), 128 threads. `part` holds SPLITS × [batch·KVH, ROWS, HD]
-// f32 accumulators, then SPLITS × [batch·KVH, ROWS, 2] (max, sum); `out` is [B, TQ, H, HD].
+// accumulators (f32; 16-bit normalised outputs with PART16), then SPLITS × [batch·KVH, ROWS, 2]
+// (max, sum); `out` is [B, TQ, H, HD].
 extern "C" __global__ void __launch_bounds__(128)
     reflex_attn_tc(const u16* __restrict__ q, const u16* __restrict__ k,
                    const u16* __restrict__ v, const MASK_T* __restrict__ mask,
@@ -69,14 +225,7 @@ extern "C" __global__ void __launch_bounds__(128)
     const u32 kend = min((u32)TK, kbeg + (u32)PER);
     const float scale = rsqrtf((float)HD);
 
-    for (u32 idx = tid; idx < BR * HCH; idx += 128) {
-        const u32 r = idx / HCH, c = idx % HCH, row = rb + r;
-        const bool ok = row < ROWS && c < HD / 8;
-        const u32 tq = ok ? row / G : 0, head = kh * G + (ok ? row % G : 0);
-        const u16* src =
-            q + (ok ? (size_t)b * QS0 + (size_t)tq * QS1 + (size_t)head * QS2 + c * 8 : 0);
-        cp_async16(smem_addr(&sQ[r * HDP + swz(r, c) * 8]), src, ok);
-    }
+    load_q_cols<HDP>(sQ, q, b, kh, rb, 0, tid);
     asm volatile("cp.async.commit_group;\n" ::);
 
     float o[NTO][4];
@@ -96,24 +245,22 @@ extern "C" __global__ void __launch_bounds__(128)
 
     for (u32 k0 = kbeg; k0 < kend; k0 += KT) {
         const u32 kn = k0 + KT;
-#if HAS_MASK
         // This tile's mask bytes, read before the wait so their latency hides behind it.
-        bool masked[2][4];
-#pragma unroll
-        for (int j = 0; j < 2; ++j)
-#pragma unroll
-            for (int e = 0; e < 4; ++e) {
-                const u32 key = k0 + j * 8 + 2 * t4 + (e & 1);
-                const u32 row = row0 + (e >= 2 ? 8 : 0);
-                masked[j][e] = row < ROWS && key < kend &&
-                               mask[(size_t)b * MASK_BS + (size_t)(row / G) * TK + key] != 0;
-            }
+#if HAS_MASK
+        const u32 masked = tile_mask(mask, b, row0, k0, kend, t4);
+#else
+        const u32 masked = 0;
 #endif
         asm volatile("cp.async.wait_group 1;\n" ::);  // Q and K(t) are in; V(t) may not be
         __syncthreads();
 
-        // S = Q·Kᵀ for the warp's 16 rows × 16 keys (two n8 tiles).
+        // S = Q·Kᵀ for the warp's 16 rows × 16 keys (two n8 tiles). With CHAINS4 the even and
+        // odd head-dim steps go into separate accumulators: four independent mma chains instead
+        // of two, so the warp waits less on each mma's latency (the sum order is fixed either way).
         float s[2][4] = {{0.f, 0.f, 0.f, 0.f}, {0.f, 0.f, 0.f, 0.f}};
+#if CHAINS4
+        float s2[2][4] = {{0.f, 0.f, 0.f, 0.f}, {0.f, 0.f, 0.f, 0.f}};
+#endif
 #pragma unroll
         for (int kk = 0; kk < HDP / 16; ++kk) {
             u32 a[4], kb[4];
@@ -126,115 +273,157 @@ extern "C" __global__ void __launch_bounds__(128)
                 const u32 r = (lane & 7) + ((lane >> 4) << 3), c = kk * 2 + ((lane >> 3) & 1);
                 ldsm_x4(kb, smem_addr(&sK[r * HDP + swz(r, c) * 8]));
             }
-            mma16816(s[0], a, kb[0], kb[1]);
-            mma16816(s[1], a, kb[2], kb[3]);
+#if CHAINS4
+            float(*acc)[4] = (kk & 1) ? s2 : s;
+#else
+            float(*acc)[4] = s;
+#endif
+            mma16816(acc[0], a, kb[0], kb[1]);
+            mma16816(acc[1], a, kb[2], kb[3]);
         }
+#if CHAINS4
+#pragma unroll
+        for (int j = 0; j < 2; ++j)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) s[j][e] += s2[j][e];
+#endif
         __syncthreads();  // every warp is done with sK
         if (kn < kend) load_kv(sK, k, KS0, KS1, KS2, b, kh, kn, kend, tid);
         asm volatile("cp.async.commit_group;\n" ::);  // empty on the last tile: the count holds
 
-        // Scale, mask, online softmax (rows g: elements 0,1; g + 8: elements 2,3).
-        float mx[2] = {START_MAX, START_MAX};
-#pragma unroll
-        for (int j = 0; j < 2; ++j)
-#pragma unroll
-            for (int e = 0; e < 4; ++e) {
-                const u32 key = k0 + j * 8 + 2 * t4 + (e & 1);
-                float val = s[j][e] * scale;
-#if HAS_MASK
-                if (masked[j][e]) val = MASKED;
-#endif
-                if (key >= kend) val = -__int_as_float(0x7f800000);
-                s[j][e] = val;
-                mx[e >> 1] = fmaxf(mx[e >> 1], val);
-            }
-        float corr[2];
-#pragma unroll
-        for (int h = 0; h < 2; ++h) {
-            mx[h] = fmaxf(mx[h], __shfl_xor_sync(0xffffffff, mx[h], 1));
-            mx[h] = fmaxf(mx[h], __shfl_xor_sync(0xffffffff, mx[h], 2));
-            const float mn = fmaxf(m[h], mx[h]);
-            corr[h] = __expf(m[h] - mn);
-            m[h] = mn;
-            l[h] *= corr[h];
-        }
-#pragma unroll
-        for (int j = 0; j < 2; ++j)
-#pragma unroll
-            for (int e = 0; e < 4; ++e) {
-                const float p = __expf(s[j][e] - m[e >> 1]);
-                s[j][e] = p;
-                l[e >> 1] += p;
-            }
-#pragma unroll
-        for (int j = 0; j < NTO; ++j) {
-            o[j][0] *= corr[0];
-            o[j][1] *= corr[0];
-            o[j][2] *= corr[1];
-            o[j][3] *= corr[1];
-        }
+        online_softmax(s, m, l, o, masked, k0, kend, t4, scale);
 
         asm volatile("cp.async.wait_group 1;\n" ::);  // V(t) is in; K(t + 1) may not be
         __syncthreads();
-
-        // O += P·V: P's accumulator layout is the A fragment of an m16k16 tile.
-        u32 pa[4] = {pack2(s[0][0], s[0][1]), pack2(s[0][2], s[0][3]), pack2(s[1][0], s[1][1]),
-                     pack2(s[1][2], s[1][3])};
-#pragma unroll
-        for (int nj = 0; nj < NTO / 2; ++nj) {
-            u32 vb[4];
-            const u32 r = lane & 15, c = nj * 2 + (lane >> 4);
-            ldsm_x4_t(vb, smem_addr(&sV[r * HDP + swz(r, c) * 8]));
-            mma16816(o[2 * nj], pa, vb[0], vb[1]);
-            mma16816(o[2 * nj + 1], pa, vb[2], vb[3]);
-        }
+        accumulate_pv(o, s, sV, lane);
         __syncthreads();  // every warp is done with sV
         if (kn < kend) load_kv(sV, v, VS0, VS1, VS2, b, kh, kn, kend, tid);
         asm volatile("cp.async.commit_group;\n" ::);
     }
-
-#pragma unroll
-    for (int h = 0; h < 2; ++h) {
-        l[h] += __shfl_xor_sync(0xffffffff, l[h], 1);
-        l[h] += __shfl_xor_sync(0xffffffff, l[h], 2);
-    }
-#pragma unroll
-    for (int h = 0; h < 2; ++h) {
-        const u32 row = row0 + 8 * h;
-        if (row >= ROWS) continue;
-#if SPLITS > 1
-        const size_t prow = ((size_t)split * gridDim.z + bkh) * ROWS + row;
-        float* po = part + prow * HD;
-#pragma unroll
-        for (int j = 0; j < NTO; ++j)
-            if (j * 8 + 2 * t4 < HD)
-                *(float2*)&po[j * 8 + 2 * t4] = make_float2(o[j][2 * h], o[j][2 * h + 1]);
-        if (t4 == 0) {
-            float* ml = part + (size_t)SPLITS * gridDim.z * ROWS * HD + prow * 2;
-            ml[0] = m[h];
-            ml[1] = l[h];
-        }
-#else
-        const float inv = 1.f / l[h];
-        const u32 tq = row / G, head = kh * G + row % G;
-        u32* dst = (u32*)(out + (((size_t)b * TQ + tq) * (KVH * G) + head) * HD);
-#pragma unroll
-        for (int j = 0; j < NTO; ++j)
-            if (j * 8 + 2 * t4 < HD)
-                dst[(j * 8 + 2 * t4) / 2] = pack2(o[j][2 * h] * inv, o[j][2 * h + 1] * inv);
-#endif
-    }
+    write_rows(o, m, l, part, out, split, bkh, b, kh, row0, t4);
 }
+
+// The same attention, double-buffered: the first half of Q's head dim lives in registers for the
+// whole split (the other half stays in shared memory: all of it in registers spills), which frees
+// the shared memory for two (K, V) slots. Tile t + 1 loads while tile t's softmax and P·V run,
+// with one barrier per tile instead of four, and half of Q's per-tile shared-memory reads gone.
+// Q's first half is staged once through slot 0. Same grid, same partials, same arithmetic per
+// tile as reflex_attn_tc (232 registers from NVRTC 12.9 at Pi0's shapes, no spills).
+// Only for padded head dims of 128 and up (the host checks): Q's halves need rows of at least 64
+// elements (8 swizzled chunks).
+#if HDP >= 128
+#define QH (HDP / 2)
+#define KREG (QH / 16)
+static_assert(BR * QH + 2 * 2 * KT * HDP <= 24 * 1024, "static shared memory (u16)");
+static_assert(BR * QH <= 2 * KT * HDP, "Q's first half stages in slot 0");
+extern "C" __global__ void __launch_bounds__(128)
+    reflex_attn_tc_db(const u16* __restrict__ q, const u16* __restrict__ k,
+                      const u16* __restrict__ v, const MASK_T* __restrict__ mask,
+                      float* __restrict__ part, u16* __restrict__ out) {
+    __shared__ __align__(128) u16 sQh[BR * QH];
+    __shared__ __align__(128) u16 slots[2 * 2 * KT * HDP];
+
+    const u32 tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
+    const u32 g = lane >> 2, t4 = lane & 3;
+    const u32 split = blockIdx.x;
+    const u32 rb = blockIdx.y * BR;
+    const u32 bkh = blockIdx.z;
+    const u32 b = bkh / KVH, kh = bkh % KVH;
+    const u32 kbeg = split * PER;
+    const u32 kend = min((u32)TK, kbeg + (u32)PER);
+    const float scale = rsqrtf((float)HD);
+
+    // Q's first half into slot 0 (then registers), its second half into sQh, tile 0 into slot 1.
+    load_q_cols<QH>(slots, q, b, kh, rb, 0, tid);
+    load_q_cols<QH>(sQh, q, b, kh, rb, QH, tid);
+    asm volatile("cp.async.commit_group;\n" ::);
+    load_kv(slots + 2 * KT * HDP, k, KS0, KS1, KS2, b, kh, kbeg, kend, tid);
+    load_kv(slots + 3 * KT * HDP, v, VS0, VS1, VS2, b, kh, kbeg, kend, tid);
+    asm volatile("cp.async.commit_group;\n" ::);
+    asm volatile("cp.async.wait_group 1;\n" ::);  // Q is in; tile 0 may not be
+    __syncthreads();
+    u32 qa[KREG][4];
+#pragma unroll
+    for (int kk = 0; kk < KREG; ++kk) {
+        const u32 r = warp * 16 + (lane & 15), c = kk * 2 + (lane >> 4);
+        ldsm_x4(qa[kk], smem_addr(&slots[r * QH + swz(r, c) * 8]));
+    }
+    // Slot 0 is free once every warp has its Q: the loop's first barrier says so.
+
+    float o[NTO][4];
+#pragma unroll
+    for (int j = 0; j < NTO; ++j) o[j][0] = o[j][1] = o[j][2] = o[j][3] = 0.f;
+    float m[2] = {START_MAX, START_MAX}, l[2] = {0.f, 0.f};
+    const u32 row0 = rb + warp * 16 + g;
+
+    u32 cur = 1;
+    for (u32 k0 = kbeg; k0 < kend; k0 += KT) {
+#if HAS_MASK
+        const u32 masked = tile_mask(mask, b, row0, k0, kend, t4);
+#else
+        const u32 masked = 0;
+#endif
+        // Only this tile's group is pending. After the barrier every warp is done with the
+        // other slot (the previous tile, or Q's staging), so the next tile may load into it.
+        asm volatile("cp.async.wait_group 0;\n" ::);
+        __syncthreads();
+        const u16* sK = slots + cur * 2 * KT * HDP;
+
+        float s[2][4] = {{0.f, 0.f, 0.f, 0.f}, {0.f, 0.f, 0.f, 0.f}};
+#if CHAINS4
+        float s2[2][4] = {{0.f, 0.f, 0.f, 0.f}, {0.f, 0.f, 0.f, 0.f}};
+#endif
+#pragma unroll
+        for (int kk = 0; kk < HDP / 16; ++kk) {
+            u32 a[4], kb[4];
+            if (kk < KREG) {
+#pragma unroll
+                for (int i = 0; i < 4; ++i) a[i] = qa[kk < KREG ? kk : 0][i];
+            } else {
+                const u32 r = warp * 16 + (lane & 15), c = (kk - KREG) * 2 + (lane >> 4);
+                ldsm_x4(a, smem_addr(&sQh[r * QH + swz(r, c) * 8]));
+            }
+            const u32 r = (lane & 7) + ((lane >> 4) << 3), c = kk * 2 + ((lane >> 3) & 1);
+            ldsm_x4(kb, smem_addr(&sK[r * HDP + swz(r, c) * 8]));
+#if CHAINS4
+            float(*acc)[4] = (kk & 1) ? s2 : s;
+#else
+            float(*acc)[4] = s;
+#endif
+            mma16816(acc[0], a, kb[0], kb[1]);
+            mma16816(acc[1], a, kb[2], kb[3]);
+        }
+#if CHAINS4
+#pragma unroll
+        for (int j = 0; j < 2; ++j)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) s[j][e] += s2[j][e];
+#endif
+        // The next tile loads during this one's softmax and P·V. Issued here rather than right
+        // after the barrier: there, ptxas keeps the copies' addresses live across S and spills.
+        if (k0 + KT < kend) {
+            u16* next = slots + (cur ^ 1) * 2 * KT * HDP;
+            load_kv(next, k, KS0, KS1, KS2, b, kh, k0 + KT, kend, tid);
+            load_kv(next + KT * HDP, v, VS0, VS1, VS2, b, kh, k0 + KT, kend, tid);
+        }
+        asm volatile("cp.async.commit_group;\n" ::);
+        online_softmax(s, m, l, o, masked, k0, kend, t4, scale);
+        accumulate_pv(o, s, sK + KT * HDP, lane);
+        cur ^= 1;
+    }
+    write_rows(o, m, l, part, out, split, bkh, b, kh, row0, t4);
+}
+#endif  // HDP >= 128
 
 // Merges the SPLITS partials: one thread per (batch·KVH, row, 4 head-dim elements).
 extern "C" __global__ void __launch_bounds__(256)
-    reflex_attn_combine(const float* __restrict__ part, u16* __restrict__ out) {
+    reflex_attn_combine(float* __restrict__ part, u16* __restrict__ out) {
     const size_t bkhs = (size_t)BATCH * KVH;
     const size_t quad = (size_t)blockIdx.x * 256 + threadIdx.x;
     if (quad >= bkhs * ROWS * (HD / 4)) return;
     const size_t prow = quad / (HD / 4);
     const u32 d = (u32)(quad % (HD / 4)) * 4;
-    const float* ml = part + (size_t)SPLITS * bkhs * ROWS * HD;
+    const float* ml = part_ml(part, bkhs);
     // Unrolled so that a thread's loads of several splits are in flight at once: one split at a
     // time, the combine took 4.4 µs for 8 splits on an H100 (load latency, not bandwidth).
     float mmax = START_MAX;
@@ -244,13 +433,27 @@ extern "C" __global__ void __launch_bounds__(256)
 #pragma unroll 8
     for (int s = 0; s < SPLITS; ++s) {
         const size_t r = (size_t)s * bkhs * ROWS + prow;
-        const float w = __expf(ml[r * 2] - mmax);
+        const float e = __expf(ml[r * 2] - mmax);
+#if PART16
+        // Normalised partials: each weighs its own sum.
+        const float w = e * ml[r * 2 + 1];
+        sum += w;
+        const uint2 h = *(const uint2*)((const u16*)part + r * HD + d);
+        const float o0 = to_f32((u16)(h.x & 0xffff)), o1 = to_f32((u16)(h.x >> 16));
+        const float o2 = to_f32((u16)(h.y & 0xffff)), o3 = to_f32((u16)(h.y >> 16));
+        a0 += o0 * w;
+        a1 += o1 * w;
+        a2 += o2 * w;
+        a3 += o3 * w;
+#else
+        const float w = e;
         sum += ml[r * 2 + 1] * w;
         const float4 o = *(const float4*)&part[r * HD + d];
         a0 += o.x * w;
         a1 += o.y * w;
         a2 += o.z * w;
         a3 += o.w * w;
+#endif
     }
     const float inv = 1.f / sum;
     const u32 bkh = (u32)(prow / ROWS), row = (u32)(prow % ROWS);

@@ -35,7 +35,7 @@ pub fn launch_tc_attention(
     // Without a split the partials are never touched: any buffer stands in.
     let part = partials;
     let part_or_out = part.clone().unwrap_or_else(|| out.clone());
-    kernel("reflex_attn_tc", 128).launch(
+    kernel(plan.entry(), 128).launch(
         client,
         plan.grid(),
         vec![q, k, v, mask, part_or_out, out.clone()],

@@ -1,0 +1,90 @@
+//! Writes the hand-written CUDA texts (`src/kernels/*_tc.cu`) with the `#define`s of the plans
+//! the models run (Pi0's expert and prefix GEMMs, the loop's attention at N = 1 and N = 10 with
+//! each variant, SigLIP's double-buffered in f16), one `.cu` file per case, for `bench/gpu/check_cuda.py` to
+//! compile with NVRTC and ptxas where there is no GPU. Needs no `cuda` feature: the plans are
+//! pure bookkeeping.
+//!
+//! Usage: `cuda-texts DIR`
+
+use std::path::PathBuf;
+
+use reflex_kernels::tc_plan::{
+    ATTN_CTAS_PER_SM, ATTN_MIN_KEYS_PER_SPLIT, TcAttentionPlan, TcGemmPlan,
+};
+
+const COMMON: &str = include_str!("../kernels/tc_common.cuh");
+const GEMM: &str = include_str!("../kernels/gemm_tc.cu");
+const ATTENTION: &str = include_str!("../kernels/attention_tc.cu");
+/// An H100's multiprocessors: the plans' splits depend on it, the texts' validity does not.
+const SMS: usize = 132;
+
+fn gemm(name: &str, [m, n, k]: [usize; 3], bias: bool, f16: bool) -> (String, String) {
+    let plan = TcGemmPlan::new([m, n, k], k, n, bias, f16, SMS).expect("a GEMM plan");
+    (name.to_string(), plan.defines() + COMMON + GEMM)
+}
+
+/// The loop's attention: 51 query tokens × 8 heads over `tk` keys of one KV head (head dim
+/// 256), q a view of the packed QKV output.
+fn pi0_attention(tk: usize, part16: bool, chains4: bool, db: bool) -> TcAttentionPlan {
+    let q = [51 * 2560, 2560, 256];
+    let kv = [tk * 256, 256, 256];
+    TcAttentionPlan::new(
+        [1, 51, tk, 8, 1, 256],
+        [q, kv, kv],
+        Some(("unsigned char", 0)),
+        false,
+        SMS * ATTN_CTAS_PER_SM,
+        ATTN_MIN_KEYS_PER_SPLIT,
+    )
+    .expect("an attention plan")
+    .with_part16(part16)
+    .with_chains4(chains4)
+    .with_double_buffer(db)
+}
+
+fn main() {
+    let dir = PathBuf::from(std::env::args().nth(1).expect("usage: cuda-texts DIR"));
+    std::fs::create_dir_all(&dir).expect("create the output directory");
+    let mut cases = vec![
+        gemm("gemm_expert_down", [51, 1024, 4096], false, false),
+        gemm("gemm_expert_gate_up", [51, 8192, 1024], false, false),
+        gemm("gemm_prefix_gate_up", [560, 32768, 2048], false, false),
+        gemm("gemm_siglip_fc1_bias_f16", [512, 4304, 1152], true, true),
+    ];
+    for (tk, n) in [(611, "n1"), (5651, "n10")] {
+        for (part16, chains4, db, v) in [
+            (false, false, false, ""),
+            (true, false, false, "_p16"),
+            (false, true, false, "_c4"),
+            (true, true, false, "_c4p16"),
+            (false, false, true, "_db"),
+            (true, false, true, "_dbp16"),
+        ] {
+            let plan = pi0_attention(tk, part16, chains4, db);
+            cases.push((
+                format!("attention_{n}{v}"),
+                plan.defines() + COMMON + ATTENTION,
+            ));
+        }
+    }
+    // SigLIP's encoder attention (head dim 72, padded; no mask, no split) in f16.
+    let s = [256 * 16 * 72, 16 * 72, 72];
+    let siglip = TcAttentionPlan::new(
+        [2, 256, 256, 16, 16, 72],
+        [s, s, s],
+        None,
+        true,
+        SMS * ATTN_CTAS_PER_SM,
+        ATTN_MIN_KEYS_PER_SPLIT,
+    )
+    .expect("SigLIP's attention plan")
+    .with_double_buffer(true);
+    cases.push((
+        "attention_siglip_f16".into(),
+        siglip.defines() + COMMON + ATTENTION,
+    ));
+    for (name, text) in &cases {
+        std::fs::write(dir.join(format!("{name}.cu")), text).expect("write a text");
+    }
+    println!("{} texts in {}", cases.len(), dir.display());
+}
