@@ -10,7 +10,9 @@ into the cache directory. The texts come from `cargo run -p reflex-kernels --bin
 
     python3 bench/gpu/check_cuda.py [--texts DIR] [--cache DIR]
 
-Without --texts it runs cuda-texts itself (a CPU build of reflex-kernels).
+Without --texts it runs cuda-texts itself (a debug CPU build of reflex-kernels, what `cargo test`
+builds too). Exit status: 0 all texts fit, 1 a text failed, 3 the wheels could not be fetched
+(no check ran; .ci/run warns and goes on).
 """
 import argparse
 import ctypes
@@ -36,9 +38,12 @@ def fetch(cache):
     if not lib or not os.path.exists(ptxas):
         os.makedirs(cache, exist_ok=True)
         wheels = os.path.join(cache, "wheels")
-        subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps",
-                        "--only-binary=:all:", "--platform", "manylinux2010_x86_64",
-                        "-d", wheels] + WHEELS, check=True)
+        got = subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps",
+                              "--only-binary=:all:", "--platform", "manylinux2010_x86_64",
+                              "-d", wheels] + WHEELS)
+        if got.returncode:
+            print("check_cuda.py: could not download " + " ".join(WHEELS), file=sys.stderr)
+            sys.exit(3)
         for w in glob.glob(os.path.join(wheels, "*.whl")):
             zipfile.ZipFile(w).extractall(cache)
         lib = glob.glob(os.path.join(cache, "nvidia/cuda_nvrtc/lib/libnvrtc.so.*"))
@@ -101,8 +106,8 @@ def main():
         texts = args.texts
         if texts is None:
             texts = os.path.join(tmp, "texts")
-            subprocess.run(["cargo", "run", "-q", "--release", "-p", "reflex-kernels",
-                            "--bin", "cuda-texts", "--", texts], check=True)
+            subprocess.run(["cargo", "run", "-q", "-p", "reflex-kernels", "--bin", "cuda-texts",
+                            "--", texts], check=True)
         failures = []
         print(f"| text | entry | registers | spill bytes | shared bytes |\n|---|---|---|---|---|")
         for path in sorted(glob.glob(os.path.join(texts, "*.cu"))):

@@ -38,10 +38,8 @@
 #                     pi0_n1_mk16 (N=1 with attention key splits of at least 32 / 16 keys), pi0_n1_cupti
 #                     (N=1 with CUPTI left attached after the cuBLASLt stream probe), pi0_n1_lt1 /
 #                     pi0_lt1 (every projection on cuBLASLt, the expert's 50-51 rows included),
-#                     pi0_n1_p16 / pi0_p16 (the attention's split partials in bf16, not f32),
-#                     pi0_n1_c4 / pi0_c4 (its scores in four mma chains), pi0_n1_c4p16 / pi0_c4p16 (both),
-#                     pi0_n1_db / pi0_db (the double-buffered attention kernel), pi0_n1_dbp16 / pi0_dbp16
-#                     (double-buffered with bf16 partials)
+#                     pi0_n1_sb / pi0_sb (the previous attention kernel: single-buffered, f32
+#                     partials), pi0_p32 (N=10, double-buffered with f32 partials)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
@@ -49,7 +47,7 @@
 #   LEROBOT_COMPILE_S=240   the compile stage's limit; it runs only if this many seconds (+30) are
 #                           left of the budget; 0 turns it off
 #   PROFILE_RUNS="pi0_n1 pi0"  T_PROFILE=240   the profile and trace stages (runs as in REFLEX_RUNS,
-#                     short; also pi0_p16 pi0_n1_p16 pi0_c4 pi0_c4p16 pi0_n1_c4p16 pi0_dbp16 pi0_n1_dbp16)
+#                     short; also pi0_sb pi0_n1_sb)
 #   T_SELFTEST_FULL=180   reflex selftest of full-size PI0 (the selftest stage)
 #   T_SELFTEST=120   reflex selftest of the tiny models (the selftest stage)
 #   SELFTEST_ARGS=""   extra flags for both selftests, e.g. "--dtypes bf16" (on an H200,
@@ -279,21 +277,13 @@ stage_reflex() {
             # (default: from 65 rows): the row rule's A/B.
             pi0_n1_lt1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 1" ;;
             pi0_lt1) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --cublaslt-min-rows 1" ;;
-            # pi0_n1 / pi0 with the attention's split partials in bf16 instead of f32: half the
-            # bytes the splits write and the combine reads (N=10: 37 splits).
-            pi0_n1_p16) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-partials-16bit" ;;
-            pi0_p16) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-partials-16bit" ;;
-            # pi0_n1 / pi0 with the attention's scores in four mma chains, and with both changes.
-            pi0_n1_c4) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-s-chains4" ;;
-            pi0_c4) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-s-chains4" ;;
-            pi0_n1_c4p16) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-s-chains4 --attn-partials-16bit" ;;
-            pi0_c4p16) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-s-chains4 --attn-partials-16bit" ;;
-            # pi0_n1 / pi0 on the double-buffered attention kernel, alone and with bf16 partials.
-            pi0_n1_db) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-double-buffer" ;;
-            pi0_db) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-double-buffer" ;;
-            pi0_n1_dbp16) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-double-buffer --attn-partials-16bit" ;;
-            pi0_dbp16) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-double-buffer --attn-partials-16bit" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_p16 pi0_p16 pi0_n1_c4 pi0_c4 pi0_n1_c4p16 pi0_c4p16 pi0_n1_db pi0_db pi0_n1_dbp16 pi0_dbp16)"; continue ;;
+            # pi0_n1 / pi0 on the previous attention kernel (single-buffered, f32 split partials;
+            # the default since 2026-12-14 is double-buffered with bf16 partials), and pi0 on the
+            # double-buffered kernel with f32 partials: the attention's A/B.
+            pi0_n1_sb) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-single-buffer --attn-partials-f32" ;;
+            pi0_sb) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-single-buffer --attn-partials-f32" ;;
+            pi0_p32) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-partials-f32" ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi
@@ -334,13 +324,8 @@ short_run_args() {
     case $1 in
         pi0) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12" ;;
         pi0_n1) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
-        pi0_p16) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --attn-partials-16bit" ;;
-        pi0_n1_p16) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --attn-partials-16bit" ;;
-        pi0_c4) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --attn-s-chains4" ;;
-        pi0_c4p16) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --attn-s-chains4 --attn-partials-16bit" ;;
-        pi0_n1_c4p16) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --attn-s-chains4 --attn-partials-16bit" ;;
-        pi0_dbp16) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --attn-double-buffer --attn-partials-16bit" ;;
-        pi0_n1_dbp16) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --attn-double-buffer --attn-partials-16bit" ;;
+        pi0_sb) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --attn-single-buffer --attn-partials-f32" ;;
+        pi0_n1_sb) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --attn-single-buffer --attn-partials-f32" ;;
         pi05) echo "--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         smolvla) echo "--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         *) return 1 ;;

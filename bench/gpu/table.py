@@ -52,16 +52,9 @@ WORKLOADS = [
     ("pi0_n1_mk16", "Pi0 N=1 (attention splits of >= 16 keys)"),
     ("pi0_n1_lt1", "Pi0 N=1 (cuBLASLt for every projection)"),
     ("pi0_n10_lt1", "Pi0 N=10 (cuBLASLt for every projection)"),
-    ("pi0_n1_p16", "Pi0 N=1 (attention partials in bf16)"),
-    ("pi0_n10_p16", "Pi0 N=10 (attention partials in bf16)"),
-    ("pi0_n1_c4", "Pi0 N=1 (attention scores in four mma chains)"),
-    ("pi0_n10_c4", "Pi0 N=10 (attention scores in four mma chains)"),
-    ("pi0_n1_c4p16", "Pi0 N=1 (four score chains, bf16 partials)"),
-    ("pi0_n10_c4p16", "Pi0 N=10 (four score chains, bf16 partials)"),
-    ("pi0_n1_db", "Pi0 N=1 (double-buffered attention)"),
-    ("pi0_n10_db", "Pi0 N=10 (double-buffered attention)"),
-    ("pi0_n1_dbp16", "Pi0 N=1 (double-buffered attention, bf16 partials)"),
-    ("pi0_n10_dbp16", "Pi0 N=10 (double-buffered attention, bf16 partials)"),
+    ("pi0_n1_sb", "Pi0 N=1 (previous attention: single-buffered, f32 partials)"),
+    ("pi0_n10_sb", "Pi0 N=10 (previous attention: single-buffered, f32 partials)"),
+    ("pi0_n10_p32", "Pi0 N=10 (double-buffered attention, f32 partials)"),
 ]
 MAIN = ("pi0_n1", "pi0_n10", "pi05_n1", "smolvla_n1")
 REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, for the notes)
@@ -78,21 +71,13 @@ REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, fo
     "pi0_n1_mk16": "pi0_n1_mk16",
     "pi0_n1_lt1": "pi0_n1_lt1",
     "pi0_lt1": "pi0_n10_lt1",
-    "pi0_n1_p16": "pi0_n1_p16",
-    "pi0_p16": "pi0_n10_p16",
-    "pi0_n1_c4": "pi0_n1_c4",
-    "pi0_c4": "pi0_n10_c4",
-    "pi0_n1_c4p16": "pi0_n1_c4p16",
-    "pi0_c4p16": "pi0_n10_c4p16",
-    "pi0_n1_db": "pi0_n1_db",
-    "pi0_db": "pi0_n10_db",
-    "pi0_n1_dbp16": "pi0_n1_dbp16",
-    "pi0_dbp16": "pi0_n10_dbp16",
+    "pi0_n1_sb": "pi0_n1_sb",
+    "pi0_sb": "pi0_n10_sb",
+    "pi0_p32": "pi0_n10_p32",
 }
 OPTIONAL_RUNS = ("pi0_n1", "pi0_f32", "pi0_nocapture", "pi0_n1_nocublas", "pi0_nocublas",
                  "pi0_n1_cupti", "pi0_n1_mk32", "pi0_n1_mk16", "pi0_n1_lt1", "pi0_lt1",
-                 "pi0_n1_p16", "pi0_p16", "pi0_n1_c4", "pi0_c4", "pi0_n1_c4p16", "pi0_c4p16",
-                 "pi0_n1_db", "pi0_db", "pi0_n1_dbp16", "pi0_dbp16")
+                 "pi0_n1_sb", "pi0_sb", "pi0_p32")
 
 
 # ------------------------------------------------------------------------------------------------

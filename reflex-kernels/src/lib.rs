@@ -130,5 +130,6 @@ pub use switch::{
     attention_ctas_per_sm, attention_double_buffer, attention_min_keys, attention_partials_16bit,
     attention_s_chains4, cublaslt_enabled, cublaslt_min_rows, fused_enabled, is_kernel_device,
     poison_outputs, set_attention_ctas_per_sm, set_attention_double_buffer, set_attention_min_keys,
-    set_attention_partials_16bit, set_attention_s_chains4, set_cublaslt, set_cublaslt_min_rows, set_fused, set_tensor_cores, tensor_cores_enabled,
+    set_attention_partials_16bit, set_attention_s_chains4, set_cublaslt, set_cublaslt_min_rows,
+    set_fused, set_tensor_cores, tensor_cores_enabled,
 };

@@ -12,9 +12,9 @@ static TENSOR_CORES: AtomicBool = AtomicBool::new(true);
 static CUBLASLT: AtomicBool = AtomicBool::new(true);
 static ATTN_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_CTAS_PER_SM);
 static CUBLASLT_MIN_ROWS: AtomicUsize = AtomicUsize::new(crate::CUBLASLT_MIN_ROWS);
-static ATTN_PART16: AtomicBool = AtomicBool::new(false);
+static ATTN_PART16: AtomicBool = AtomicBool::new(true);
 static ATTN_CHAINS4: AtomicBool = AtomicBool::new(false);
-static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(false);
+static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(true);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
@@ -94,9 +94,9 @@ pub fn attention_min_keys() -> usize {
 }
 
 /// Whether the tensor-core attention stores its split partials normalised in the operand type
-/// (bf16/f16) instead of f32, halving what the combine reads and the splits write (off by
-/// default). An A/B knob (`reflex bench --attn-partials-16bit`); on, each split's output is
-/// rounded to the operand type once before the combine weighs it.
+/// (bf16/f16) instead of f32, halving what the combine reads and the splits write (on by
+/// default). Each split's output is then rounded to the operand type once before the combine
+/// weighs it. An A/B knob (`reflex bench --attn-partials-f32` turns it off).
 pub fn set_attention_partials_16bit(enabled: bool) {
     ATTN_PART16.store(enabled, Ordering::Relaxed);
 }
@@ -119,8 +119,9 @@ pub fn attention_s_chains4() -> bool {
 }
 
 /// Whether the tensor-core attention runs its double-buffered kernel (half of Q in registers, two
-/// K/V slots, one barrier per tile) where the head dim pads to 128 or more (off by default). An
-/// A/B knob (`reflex bench --attn-double-buffer`); the arithmetic per tile is the same.
+/// K/V slots, one barrier per tile) where the head dim pads to 128 or more (on by default; off,
+/// the single-buffered kernel). The arithmetic per tile is the same. An A/B knob (`reflex bench
+/// --attn-single-buffer` turns it off).
 pub fn set_attention_double_buffer(enabled: bool) {
     ATTN_DOUBLE_BUFFER.store(enabled, Ordering::Relaxed);
 }

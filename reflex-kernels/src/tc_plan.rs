@@ -516,7 +516,10 @@ mod tests {
         );
         assert_eq!(p.partial_len(), p.splits * 408 * 258);
         assert_eq!(p.entry(), "reflex_attn_tc");
-        assert_eq!(p.clone().with_double_buffer(true).entry(), "reflex_attn_tc_db");
+        assert_eq!(
+            p.clone().with_double_buffer(true).entry(),
+            "reflex_attn_tc_db"
+        );
         let half = p.clone().with_part16(true);
         assert_eq!(half.partial_len(), p.splits * 408 * 130);
         assert!(half.defines().contains("#define PART16 1\n"));
@@ -531,10 +534,14 @@ mod tests {
         };
         assert!(plan([1, 4, 9, 4, 2, 64], s).is_some());
         // Head dims that pad to 64 stay on the single-buffered kernel (Q's halves too narrow).
-        let narrow = plan([1, 4, 9, 4, 2, 64], s).unwrap().with_double_buffer(true);
+        let narrow = plan([1, 4, 9, 4, 2, 64], s)
+            .unwrap()
+            .with_double_buffer(true);
         assert!(!narrow.double_buffer);
         assert_eq!(narrow.entry(), "reflex_attn_tc");
-        let padded = plan([1, 4, 9, 4, 2, 72], s).unwrap().with_double_buffer(true);
+        let padded = plan([1, 4, 9, 4, 2, 72], s)
+            .unwrap()
+            .with_double_buffer(true);
         assert_eq!(padded.entry(), "reflex_attn_tc_db");
         assert!(
             plan([1, 4, 9, 4, 2, 72], s).is_some(),

@@ -79,18 +79,18 @@ pub struct BenchArgs {
     /// more partials to combine. An A/B knob for the planner, like `--attn-ctas-per-sm`.
     #[arg(long, value_parser = clap::value_parser!(u16).range(16..=4096))]
     pub attn_min_keys: Option<u16>,
-    /// Store the tensor-core attention's key-split partials normalised in bf16/f16 instead of
-    /// f32: half the bytes between the splits and their combine. An A/B knob.
+    /// Store the tensor-core attention's key-split partials in f32 (the default stores them
+    /// normalised in bf16/f16: half the bytes between the splits and their combine). An A/B knob.
     #[arg(long)]
-    pub attn_partials_16bit: bool,
+    pub attn_partials_f32: bool,
     /// Accumulate the tensor-core attention's scores in four mma chains instead of two (more
     /// registers, less waiting on each mma). An A/B knob.
     #[arg(long)]
     pub attn_s_chains4: bool,
-    /// Run the tensor-core attention's double-buffered kernel (half of Q in registers, two K/V
-    /// slots, one barrier per tile). An A/B knob.
+    /// Run the tensor-core attention's single-buffered kernel (Q in shared memory, one K/V slot,
+    /// four barriers per tile) instead of the double-buffered default. An A/B knob.
     #[arg(long)]
-    pub attn_double_buffer: bool,
+    pub attn_single_buffer: bool,
     /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
@@ -273,11 +273,11 @@ pub struct BenchReport {
     pub attn_ctas_per_sm: usize,
     /// The attention planner's fewest keys per split (`--attn-min-keys`).
     pub attn_min_keys: usize,
-    /// Whether the attention's split partials were 16-bit (`--attn-partials-16bit`).
+    /// Whether the attention's split partials were 16-bit (off with `--attn-partials-f32`).
     pub attn_partials_16bit: bool,
     /// Whether the attention's scores ran in four mma chains (`--attn-s-chains4`).
     pub attn_s_chains4: bool,
-    /// Whether the attention ran double-buffered (`--attn-double-buffer`).
+    /// Whether the attention ran double-buffered (off with `--attn-single-buffer`).
     pub attn_double_buffer: bool,
 }
 
@@ -330,9 +330,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     if let Some(n) = args.attn_min_keys {
         reflex_kernels::set_attention_min_keys(n.into());
     }
-    reflex_kernels::set_attention_partials_16bit(args.attn_partials_16bit);
+    reflex_kernels::set_attention_partials_16bit(!args.attn_partials_f32);
     reflex_kernels::set_attention_s_chains4(args.attn_s_chains4);
-    reflex_kernels::set_attention_double_buffer(args.attn_double_buffer);
+    reflex_kernels::set_attention_double_buffer(!args.attn_single_buffer);
     let (setup, model) = match &args.random {
         Some(name) => Setup::random(name, args.weights_seed, &device, args.dtype)?,
         None => {

@@ -152,11 +152,12 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
             // On a GPU the loop must really be a graph, replayed for the later chunks.
             // burn-ndarray never reports a buffer unique, so every merge counts as a moved
             // buffer there and the loop is never recorded (StreamConfig::capture_loop).
-            let (want_replays, want_encodes) = if args.device == DeviceArg::Ndarray || args.no_capture {
-                (0, 0)
-            } else {
-                (CAPTURE_REPLAYS, ENCODE_REPLAYS)
-            };
+            let (want_replays, want_encodes) =
+                if args.device == DeviceArg::Ndarray || args.no_capture {
+                    (0, 0)
+                } else {
+                    (CAPTURE_REPLAYS, ENCODE_REPLAYS)
+                };
             let capture_ok = capture_rel <= tolerance
                 && capture.replays == want_replays
                 && capture.encode_replays == want_encodes
@@ -249,7 +250,9 @@ fn stream_diffs<M: StreamingModel + 'static>(
         let state = s.state(model.as_ref(), k);
         let noise = Noise::Seeded(seed + k as u64);
         lock.step(&inputs, k as u64, state.as_ref(), &noise, false)?;
-        io.note(format!("selftest:   chunk {k}: Reflex and Standard done; third stream (capture {capture})"));
+        io.note(format!(
+            "selftest:   chunk {k}: Reflex and Standard done; third stream (capture {capture})"
+        ));
         captured.observe(Frame::new(inputs, k as u64))?;
         io.note(format!("selftest:   chunk {k}: observed"));
         let got = host(captured.act(state.as_ref(), noise.clone())?.actions)?;

@@ -140,7 +140,7 @@ impl Bench {
     }
 
     /// The loop's attention at Pi0's shapes over 1, 4 and 10 frames: the tensor-core kernel
-    /// (f32 partials and 16-bit ones) and the FFMA kernel it replaced.
+    /// (its default and its variants) and the FFMA kernel it replaced.
     fn attention(&mut self, dtype: DType) {
         for frames in [1usize, 4, 10] {
             let tk = frames * FRAME + DYN;
@@ -160,30 +160,13 @@ impl Bench {
                 || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
             );
             if dtype != DType::F32 {
-                // The split partials in bf16/f16 instead of f32, same inputs.
-                self.pair(
-                    "attention_part16",
-                    format!("q [1, {DYN}, {HEADS}, {HEAD_DIM}] × {tk} keys"),
-                    dtype,
-                    || {
-                        reflex_kernels::set_attention_partials_16bit(true);
-                        let y = reflex_kernels::dynamic_attention(
-                            q.clone(),
-                            k.clone(),
-                            v.clone(),
-                            Some(&mask),
-                        );
-                        reflex_kernels::set_attention_partials_16bit(false);
-                        y.unwrap()
-                    },
-                    || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),
-                );
-                // The kernel's other variants: (16-bit partials, four S chains, double buffer).
+                // The kernel's other variants (the default: double-buffered, 16-bit partials):
+                // (16-bit partials, four S chains, double buffer).
                 for (label, part16, chains4, db) in [
-                    ("attention_chains4", false, true, false),
-                    ("attention_c4_p16", true, true, false),
-                    ("attention_db", false, false, true),
-                    ("attention_db_p16", true, false, true),
+                    ("attention_sb_f32", false, false, false),
+                    ("attention_sb", true, false, false),
+                    ("attention_sb_c4", true, true, false),
+                    ("attention_db_f32", false, false, true),
                 ] {
                     self.pair(
                         label,
@@ -200,8 +183,8 @@ impl Bench {
                                 Some(&mask),
                             );
                             reflex_kernels::set_attention_s_chains4(false);
-                            reflex_kernels::set_attention_partials_16bit(false);
-                            reflex_kernels::set_attention_double_buffer(false);
+                            reflex_kernels::set_attention_partials_16bit(true);
+                            reflex_kernels::set_attention_double_buffer(true);
                             y.unwrap()
                         },
                         || reference::attention(q.clone(), k.clone(), v.clone(), Some(&mask)),

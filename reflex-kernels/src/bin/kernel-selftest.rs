@@ -760,10 +760,19 @@ impl Suite {
                 .unwrap()
             };
             let variants = [
-                ("16-bit partials", variant(true, false, false)),
-                ("four S chains", variant(false, true, false)),
-                ("double-buffered", variant(false, false, true)),
-                ("double-buffered, 16-bit partials", variant(true, false, true)),
+                (
+                    "single-buffered, f32 partials",
+                    variant(false, false, false),
+                ),
+                (
+                    "single-buffered, 16-bit partials",
+                    variant(true, false, false),
+                ),
+                (
+                    "single-buffered, four S chains",
+                    variant(false, true, false),
+                ),
+                ("double-buffered, f32 partials", variant(false, false, true)),
             ];
             let qd: Vec<f32> = qv
                 .chunks((HEADS + 2) * HEAD_DIM)
@@ -834,8 +843,9 @@ impl Suite {
             let mask =
                 Tensor::<4, Bool>::from_data(TensorData::new(out_mask, [b, 1, tq, tk]), &dev);
             let m = masked.then_some(&mask);
-            // The double-buffered kernel too (head dims that pad to 128 or more take it).
-            let got_db = attention_variant(false, false, true, || {
+            // The single-buffered kernel too (the default, double-buffered, takes head dims that
+            // pad to 128 or more).
+            let got_sb = attention_variant(true, false, false, || {
                 reflex_kernels::dynamic_attention(q.clone(), k.clone(), v.clone(), m).map(host)
             })
             .unwrap();
@@ -864,9 +874,9 @@ impl Suite {
             );
             self.record(
                 "dynamic_attention",
-                format!("[{b}, {tq}, {h}/{kvh}, {hd}] {tk} keys mask {masked}, double-buffered"),
+                format!("[{b}, {tq}, {h}/{kvh}, {hd}] {tk} keys mask {masked}, single-buffered"),
                 dtype,
-                &got_db,
+                &got_sb,
                 &r,
                 &want,
                 true,
@@ -1215,14 +1225,19 @@ fn gemm_group(cublas: bool, rows: usize) -> &'static str {
     }
 }
 
-/// Runs `f` with the attention kernel's variant switches set, then restores the defaults (off).
+/// Runs `f` with the attention kernel's variant switches set, then restores them.
 fn attention_variant<T>(part16: bool, chains4: bool, db: bool, f: impl FnOnce() -> T) -> T {
+    let was = (
+        reflex_kernels::attention_partials_16bit(),
+        reflex_kernels::attention_s_chains4(),
+        reflex_kernels::attention_double_buffer(),
+    );
     reflex_kernels::set_attention_partials_16bit(part16);
     reflex_kernels::set_attention_s_chains4(chains4);
     reflex_kernels::set_attention_double_buffer(db);
     let y = f();
-    reflex_kernels::set_attention_partials_16bit(false);
-    reflex_kernels::set_attention_s_chains4(false);
-    reflex_kernels::set_attention_double_buffer(false);
+    reflex_kernels::set_attention_partials_16bit(was.0);
+    reflex_kernels::set_attention_s_chains4(was.1);
+    reflex_kernels::set_attention_double_buffer(was.2);
     y
 }
