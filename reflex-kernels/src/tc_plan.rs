@@ -312,6 +312,23 @@ impl TcAttentionPlan {
         Self { part16, ..self }
     }
 
+    /// The plan of Pi0's expert attention in the loop (bf16): 51 query tokens × 8 heads over
+    /// `tk` keys of one KV head of 256, q a view of the packed QKV output (rows of 2,560), a
+    /// byte mask, the default split size, `slots` resident CTAs.
+    pub fn pi0_expert(tk: usize, slots: usize) -> Self {
+        let q = [51 * 2560, 2560, 256];
+        let kv = [tk * 256, 256, 256];
+        Self::new(
+            [1, 51, tk, 8, 1, 256],
+            [q, kv, kv],
+            Some(("unsigned char", 0)),
+            false,
+            slots,
+            ATTN_MIN_KEYS_PER_SPLIT,
+        )
+        .expect("Pi0's expert attention fits the kernel")
+    }
+
     /// `(token, head)` rows of one KV head's group.
     pub fn rows(&self) -> usize {
         self.tq * (self.heads / self.kv_heads)
@@ -479,17 +496,7 @@ mod tests {
     }
 
     fn pi0_attention(tk: usize) -> TcAttentionPlan {
-        let q = [51 * 2560, 2560, 256];
-        let kv = [tk * 256, 256, 256];
-        TcAttentionPlan::new(
-            [1, 51, tk, 8, 1, 256],
-            [q, kv, kv],
-            Some(("unsigned char", 0)),
-            false,
-            H100_SMS * ATTN_CTAS_PER_SM,
-            ATTN_MIN_KEYS_PER_SPLIT,
-        )
-        .unwrap()
+        TcAttentionPlan::pi0_expert(tk, H100_SMS * ATTN_CTAS_PER_SM)
     }
 
     #[test]

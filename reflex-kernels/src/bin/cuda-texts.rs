@@ -23,23 +23,12 @@ fn gemm(name: &str, [m, n, k]: [usize; 3], bias: bool, f16: bool) -> (String, St
     (name.to_string(), plan.defines() + COMMON + GEMM)
 }
 
-/// The loop's attention: 51 query tokens × 8 heads over `tk` keys of one KV head (head dim
-/// 256), q a view of the packed QKV output.
+/// The loop's attention (`TcAttentionPlan::pi0_expert`) with the kernel's variant switches.
 fn pi0_attention(tk: usize, part16: bool, chains4: bool, db: bool) -> TcAttentionPlan {
-    let q = [51 * 2560, 2560, 256];
-    let kv = [tk * 256, 256, 256];
-    TcAttentionPlan::new(
-        [1, 51, tk, 8, 1, 256],
-        [q, kv, kv],
-        Some(("unsigned char", 0)),
-        false,
-        SMS * ATTN_CTAS_PER_SM,
-        ATTN_MIN_KEYS_PER_SPLIT,
-    )
-    .expect("an attention plan")
-    .with_part16(part16)
-    .with_chains4(chains4)
-    .with_double_buffer(db)
+    TcAttentionPlan::pi0_expert(tk, SMS * ATTN_CTAS_PER_SM)
+        .with_part16(part16)
+        .with_chains4(chains4)
+        .with_double_buffer(db)
 }
 
 fn main() {

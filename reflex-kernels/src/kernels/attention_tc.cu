@@ -204,6 +204,28 @@ __device__ __forceinline__ void write_rows(float (&o)[NTO][4], const float (&m)[
     }
 }
 
+// Where this thread works: its lane, warp and quad (g = lane / 4, t4 = lane % 4), and its CTA's
+// key split [kbeg, kend), row block rb and (batch, KV head).
+struct Cta {
+    u32 tid, lane, warp, g, t4, split, rb, bkh, b, kh, kbeg, kend;
+};
+__device__ __forceinline__ Cta this_cta() {
+    Cta c;
+    c.tid = threadIdx.x;
+    c.lane = c.tid & 31;
+    c.warp = c.tid >> 5;
+    c.g = c.lane >> 2;
+    c.t4 = c.lane & 3;
+    c.split = blockIdx.x;
+    c.rb = blockIdx.y * BR;
+    c.bkh = blockIdx.z;
+    c.b = c.bkh / KVH;
+    c.kh = c.bkh % KVH;
+    c.kbeg = c.split * PER;
+    c.kend = min((u32)TK, c.kbeg + (u32)PER);
+    return c;
+}
+
 // grid (split, row block, batch·KVH), 128 threads. `part` holds SPLITS × [batch·KVH, ROWS, HD]
 // accumulators (f32; 16-bit normalised outputs with PART16), then SPLITS × [batch·KVH, ROWS, 2]
 // (max, sum); `out` is [B, TQ, H, HD].
@@ -215,14 +237,9 @@ extern "C" __global__ void __launch_bounds__(128)
     __shared__ __align__(128) u16 sK[KT * HDP];
     __shared__ __align__(128) u16 sV[KT * HDP];
 
-    const u32 tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
-    const u32 g = lane >> 2, t4 = lane & 3;
-    const u32 split = blockIdx.x;
-    const u32 rb = blockIdx.y * BR;
-    const u32 bkh = blockIdx.z;
-    const u32 b = bkh / KVH, kh = bkh % KVH;
-    const u32 kbeg = split * PER;
-    const u32 kend = min((u32)TK, kbeg + (u32)PER);
+    const Cta c = this_cta();
+    const u32 tid = c.tid, lane = c.lane, warp = c.warp, t4 = c.t4, split = c.split, rb = c.rb;
+    const u32 bkh = c.bkh, b = c.b, kh = c.kh, kbeg = c.kbeg, kend = c.kend;
     const float scale = rsqrtf((float)HD);
 
     load_q_cols<HDP>(sQ, q, b, kh, rb, 0, tid);
@@ -233,7 +250,7 @@ extern "C" __global__ void __launch_bounds__(128)
     for (int j = 0; j < NTO; ++j) o[j][0] = o[j][1] = o[j][2] = o[j][3] = 0.f;
     float m[2] = {START_MAX, START_MAX}, l[2] = {0.f, 0.f};
     // This thread's two rows (g and g + 8 of the warp's 16).
-    const u32 row0 = rb + warp * 16 + g;
+    const u32 row0 = rb + warp * 16 + c.g;
 
     // K and V of a tile travel as separate cp.async groups into one buffer each, so V(t) lands
     // while S(t) is computed and K(t + 1) while the softmax and P·V(t) are: the groups go
@@ -323,14 +340,9 @@ extern "C" __global__ void __launch_bounds__(128)
     __shared__ __align__(128) u16 sQh[BR * QH];
     __shared__ __align__(128) u16 slots[2 * 2 * KT * HDP];
 
-    const u32 tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
-    const u32 g = lane >> 2, t4 = lane & 3;
-    const u32 split = blockIdx.x;
-    const u32 rb = blockIdx.y * BR;
-    const u32 bkh = blockIdx.z;
-    const u32 b = bkh / KVH, kh = bkh % KVH;
-    const u32 kbeg = split * PER;
-    const u32 kend = min((u32)TK, kbeg + (u32)PER);
+    const Cta c = this_cta();
+    const u32 tid = c.tid, lane = c.lane, warp = c.warp, t4 = c.t4, split = c.split, rb = c.rb;
+    const u32 bkh = c.bkh, b = c.b, kh = c.kh, kbeg = c.kbeg, kend = c.kend;
     const float scale = rsqrtf((float)HD);
 
     // Q's first half into slot 0 (then registers), its second half into sQh, tile 0 into slot 1.
@@ -354,7 +366,7 @@ extern "C" __global__ void __launch_bounds__(128)
 #pragma unroll
     for (int j = 0; j < NTO; ++j) o[j][0] = o[j][1] = o[j][2] = o[j][3] = 0.f;
     float m[2] = {START_MAX, START_MAX}, l[2] = {0.f, 0.f};
-    const u32 row0 = rb + warp * 16 + g;
+    const u32 row0 = rb + warp * 16 + c.g;
 
     u32 cur = 1;
     for (u32 k0 = kbeg; k0 < kend; k0 += KT) {
