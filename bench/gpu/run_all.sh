@@ -280,9 +280,9 @@ stage_reflex() {
             # pi0_n1 / pi0 on the previous attention kernel (single-buffered, f32 split partials;
             # the default since 2026-12-14 is double-buffered with bf16 partials), and pi0 on the
             # double-buffered kernel with f32 partials: the attention's A/B.
-            pi0_n1_sb) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-single-buffer --attn-partials-f32" ;;
-            pi0_sb) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-single-buffer --attn-partials-f32" ;;
-            pi0_p32) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-partials-f32" ;;
+            pi0_n1_sb) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-buffering single --attn-partials f32" ;;
+            pi0_sb) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-buffering single --attn-partials f32" ;;
+            pi0_p32) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-partials f32" ;;
             *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32)"; continue ;;
         esac
         t=$(allot "$want")
@@ -324,8 +324,8 @@ short_run_args() {
     case $1 in
         pi0) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12" ;;
         pi0_n1) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
-        pi0_sb) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --attn-single-buffer --attn-partials-f32" ;;
-        pi0_n1_sb) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --attn-single-buffer --attn-partials-f32" ;;
+        pi0_sb) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --attn-buffering single --attn-partials f32" ;;
+        pi0_n1_sb) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --attn-buffering single --attn-partials f32" ;;
         pi05) echo "--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         smolvla) echo "--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         *) return 1 ;;

@@ -34,6 +34,11 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         svg.as_os_str(),
         "--attn-ctas-per-sm".as_ref(),
         "3".as_ref(),
+        "--attn-buffering".as_ref(),
+        "single".as_ref(),
+        "--attn-partials".as_ref(),
+        "f32".as_ref(),
+        "--attn-s-chains4".as_ref(),
         "--no-capture-observe".as_ref(),
     ]);
     assert_eq!(r.exit, Exit::Ok, "{}", r.all());
@@ -62,6 +67,10 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert_eq!(j["window_sweep"].as_array().unwrap().len(), 2);
     // The planner knob is reported as set (the CPU never runs the kernel it plans).
     assert_eq!(j["attn_ctas_per_sm"], 3);
+    // So are the attention kernel's variant switches (defaults: double-buffered, 16-bit).
+    assert_eq!(j["attn_double_buffer"], false);
+    assert_eq!(j["attn_partials_16bit"], false);
+    assert_eq!(j["attn_s_chains4"], true);
     assert_eq!(j["tensor_cores"], false);
     // Graphs are recorded on `cuda` only: nothing is recorded on the CPU.
     assert_eq!(by("Reflex")["encode_replays"], 0);

@@ -51,3 +51,34 @@ fn bad_selftest_flags_are_usage_errors() {
         assert_eq!(r.exit, Exit::Usage, "{bad:?}: {}", r.all());
     }
 }
+
+#[test]
+fn no_capture_runs_the_third_stream_plain_and_expects_no_replays() {
+    let tmp = tempfile::tempdir().unwrap();
+    let replays = |extra: &[&str]| {
+        let json = tmp.path().join("selftest.json");
+        let mut args: Vec<&std::ffi::OsStr> = [
+            "selftest", "--device", "cpu", "--archs", "tiny-pi0", "--dtypes", "f32",
+        ]
+        .iter()
+        .chain(extra)
+        .map(std::ffi::OsStr::new)
+        .collect();
+        args.extend(["--json".as_ref(), json.as_os_str()]);
+        let r = reflex(&args);
+        assert_eq!(r.exit, Exit::Ok, "{}", r.all());
+        // The phase notes say how far each chunk got.
+        assert!(r.err.contains("chunk 6: observed"), "{}", r.err);
+        let rows: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        let row = &rows.as_array().unwrap()[0];
+        assert_eq!(row["pass"], true, "{row}");
+        (
+            row["capture_replays"].clone(),
+            row["encode_replays"].clone(),
+        )
+    };
+    // flex re-runs a recorded closure as its "graph": the loop and encode replay by default.
+    assert_eq!(replays(&[]), (5.into(), 6.into()));
+    assert_eq!(replays(&["--no-capture"]), (0.into(), 0.into()));
+}

@@ -79,18 +79,21 @@ pub struct BenchArgs {
     /// more partials to combine. An A/B knob for the planner, like `--attn-ctas-per-sm`.
     #[arg(long, value_parser = clap::value_parser!(u16).range(16..=4096))]
     pub attn_min_keys: Option<u16>,
-    /// Store the tensor-core attention's key-split partials in f32 (the default stores them
-    /// normalised in bf16/f16: half the bytes between the splits and their combine). An A/B knob.
-    #[arg(long)]
-    pub attn_partials_f32: bool,
+    /// The tensor-core attention's key-split partials: `f32`, or `16bit` (normalised in the
+    /// operand type, half the bytes between the splits and their combine). Default: the library's
+    /// (`reflex_kernels::attention_partials_16bit`). An A/B knob.
+    #[arg(long, value_enum)]
+    pub attn_partials: Option<AttnPartials>,
     /// Accumulate the tensor-core attention's scores in four mma chains instead of two (more
     /// registers, less waiting on each mma). An A/B knob.
     #[arg(long)]
     pub attn_s_chains4: bool,
-    /// Run the tensor-core attention's single-buffered kernel (Q in shared memory, one K/V slot,
-    /// four barriers per tile) instead of the double-buffered default. An A/B knob.
-    #[arg(long)]
-    pub attn_single_buffer: bool,
+    /// The tensor-core attention kernel: `single` buffered (Q in shared memory, one K/V slot,
+    /// four barriers per tile) or `double` buffered (half of Q in registers, two K/V slots, one
+    /// barrier per tile). Default: the library's (`reflex_kernels::attention_double_buffer`). An
+    /// A/B knob.
+    #[arg(long, value_enum)]
+    pub attn_buffering: Option<AttnBuffering>,
     /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
@@ -273,12 +276,31 @@ pub struct BenchReport {
     pub attn_ctas_per_sm: usize,
     /// The attention planner's fewest keys per split (`--attn-min-keys`).
     pub attn_min_keys: usize,
-    /// Whether the attention's split partials were 16-bit (off with `--attn-partials-f32`).
+    /// Whether the attention's split partials were 16-bit (`--attn-partials`).
     pub attn_partials_16bit: bool,
     /// Whether the attention's scores ran in four mma chains (`--attn-s-chains4`).
     pub attn_s_chains4: bool,
-    /// Whether the attention ran double-buffered (off with `--attn-single-buffer`).
+    /// Whether the attention ran double-buffered (`--attn-buffering`).
     pub attn_double_buffer: bool,
+}
+
+/// `--attn-partials`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AttnPartials {
+    /// f32 accumulators, max and sum.
+    F32,
+    /// Each split's output normalised in bf16/f16, then f32 max and sum.
+    #[value(name = "16bit")]
+    Bits16,
+}
+
+/// `--attn-buffering`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AttnBuffering {
+    /// `reflex_attn_tc`: Q in shared memory, one K/V slot.
+    Single,
+    /// `reflex_attn_tc_db`: half of Q in registers, two K/V slots.
+    Double,
 }
 
 /// Runs the command.
@@ -330,9 +352,16 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     if let Some(n) = args.attn_min_keys {
         reflex_kernels::set_attention_min_keys(n.into());
     }
-    reflex_kernels::set_attention_partials_16bit(!args.attn_partials_f32);
-    reflex_kernels::set_attention_s_chains4(args.attn_s_chains4);
-    reflex_kernels::set_attention_double_buffer(!args.attn_single_buffer);
+    if let Some(p) = args.attn_partials {
+        reflex_kernels::set_attention_partials_16bit(p == AttnPartials::Bits16);
+    }
+    // Set only when asked: the switches are process-wide (the default stays the library's).
+    if args.attn_s_chains4 {
+        reflex_kernels::set_attention_s_chains4(true);
+    }
+    if let Some(b) = args.attn_buffering {
+        reflex_kernels::set_attention_double_buffer(b == AttnBuffering::Double);
+    }
     let (setup, model) = match &args.random {
         Some(name) => Setup::random(name, args.weights_seed, &device, args.dtype)?,
         None => {
