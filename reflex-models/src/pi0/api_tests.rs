@@ -7,7 +7,7 @@ use reflex_cache::positions::{count_valid, positions_after};
 use reflex_cache::{HistoryPolicy, Mask, Region, Token};
 
 use super::masks::{segment_mask, suffix_mask, suffix_rule};
-use super::{Context, FrameInputs, Noise, PiModel};
+use super::{Context, FrameInputs, Noise, PiModel, SegmentKv};
 use crate::error::ModelError;
 use crate::nn::mixture::joint_layer;
 use crate::parity::CaseFiles;
@@ -18,13 +18,13 @@ fn model(name: &str, device: &Device) -> PiModel {
     load_fixture(name, device).model
 }
 
-/// The fixture frame of `name` encoded and rotated as `m`'s context, with the fixture's state
-/// and noise.
-fn fixture_context(
+/// The fixture frame of `name` encoded as `m`'s segment (unrotated keys), with its positions and
+/// the fixture's state and noise.
+fn fixture_segment(
     m: &PiModel,
     name: &str,
     device: &Device,
-) -> (Context, Option<Tensor<1>>, Tensor<2>) {
+) -> (SegmentKv, Vec<usize>, Option<Tensor<1>>, Tensor<2>) {
     let (frame, state, noise) = fixture_inputs(name, device);
     let prefix = m
         .embed_frame(
@@ -38,6 +38,17 @@ fn fixture_context(
     let seg = m
         .encode_segment(prefix.embs, &prefix.valid, &positions, None)
         .unwrap();
+    (seg, positions, state, noise)
+}
+
+/// The fixture frame of `name` encoded and rotated as `m`'s context, with the fixture's state
+/// and noise.
+fn fixture_context(
+    m: &PiModel,
+    name: &str,
+    device: &Device,
+) -> (Context, Option<Tensor<1>>, Tensor<2>) {
+    let (seg, _, state, noise) = fixture_segment(m, name, device);
     (m.rotate_segment(&seg).unwrap(), state, noise)
 }
 
@@ -479,19 +490,7 @@ fn preallocated_suffix_attention_is_bitwise_the_reference() {
 fn rotated_layer0_keys_match_the_fixture() {
     for device in devices() {
         let m = model("pi0", &device);
-        let (frame, _, _) = fixture_inputs("pi0", &device);
-        let prefix = m
-            .embed_frame(
-                &frame.images,
-                &frame.image_masks,
-                &frame.tokens,
-                &frame.token_masks,
-            )
-            .unwrap();
-        let positions = positions_after(0, &prefix.valid);
-        let seg = m
-            .encode_segment(prefix.embs, &prefix.valid, &positions, None)
-            .unwrap();
+        let (seg, positions, _, _) = fixture_segment(&m, "pi0", &device);
         let k = m.rotate(seg.layers[0].k.clone(), &positions).unwrap();
         let case = CaseFiles::read(&fixture_dir("pi0")).unwrap();
         // Fixture layout [B, kvh, T, hd]; ours [T, kvh, hd] (kvh = 1 here).
