@@ -283,7 +283,16 @@ stage_reflex() {
             pi0_n1_sb) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-buffering single --attn-partials f32" ;;
             pi0_sb) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-buffering single --attn-partials f32" ;;
             pi0_p32) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-partials f32" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32)"; continue ;;
+            # pi0_n1 with the GEMM's K splits summed in a thread-block cluster (no reduce kernel),
+            # then also the GLU in the gate/up epilogue, then also splits for 2 CTAs per SM; pi0
+            # with the first two; pi0 at N=10 with attention splits of >= 320 keys (about one
+            # CTA per SM, half the partials): the GEMM's and the split planner's A/B.
+            pi0_n1_cl) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster" ;;
+            pi0_n1_glu) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster --gemm-glu fused" ;;
+            pi0_n1_cl2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster --gemm-glu fused --gemm-ctas-per-sm 2" ;;
+            pi0_glu) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --gemm-reduce cluster --gemm-glu fused" ;;
+            pi0_mk320) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 320" ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32 pi0_n1_cl pi0_n1_glu pi0_n1_cl2 pi0_glu pi0_mk320)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi
@@ -326,6 +335,7 @@ short_run_args() {
         pi0_n1) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         pi0_sb) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --attn-buffering single --attn-partials f32" ;;
         pi0_n1_sb) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --attn-buffering single --attn-partials f32" ;;
+        pi0_n1_glu) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --gemm-reduce cluster --gemm-glu fused" ;;
         pi05) echo "--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         smolvla) echo "--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         *) return 1 ;;

@@ -55,6 +55,11 @@ WORKLOADS = [
     ("pi0_n1_sb", "Pi0 N=1 (previous attention: single-buffered, f32 partials)"),
     ("pi0_n10_sb", "Pi0 N=10 (previous attention: single-buffered, f32 partials)"),
     ("pi0_n10_p32", "Pi0 N=10 (double-buffered attention, f32 partials)"),
+    ("pi0_n1_cl", "Pi0 N=1 (GEMM splits summed in a cluster)"),
+    ("pi0_n1_glu", "Pi0 N=1 (cluster splits + GLU in the gate/up epilogue)"),
+    ("pi0_n1_cl2", "Pi0 N=1 (cluster + GLU, GEMM splits for 2 CTAs/SM)"),
+    ("pi0_n10_glu", "Pi0 N=10 (cluster splits + GLU in the gate/up epilogue)"),
+    ("pi0_n10_mk320", "Pi0 N=10 (attention splits of >= 320 keys)"),
 ]
 MAIN = ("pi0_n1", "pi0_n10", "pi05_n1", "smolvla_n1")
 REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, for the notes)
@@ -74,10 +79,16 @@ REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, fo
     "pi0_n1_sb": "pi0_n1_sb",
     "pi0_sb": "pi0_n10_sb",
     "pi0_p32": "pi0_n10_p32",
+    "pi0_n1_cl": "pi0_n1_cl",
+    "pi0_n1_glu": "pi0_n1_glu",
+    "pi0_n1_cl2": "pi0_n1_cl2",
+    "pi0_glu": "pi0_n10_glu",
+    "pi0_mk320": "pi0_n10_mk320",
 }
 OPTIONAL_RUNS = ("pi0_n1", "pi0_f32", "pi0_nocapture", "pi0_n1_nocublas", "pi0_nocublas",
                  "pi0_n1_cupti", "pi0_n1_mk32", "pi0_n1_mk16", "pi0_n1_lt1", "pi0_lt1",
-                 "pi0_n1_sb", "pi0_sb", "pi0_p32")
+                 "pi0_n1_sb", "pi0_sb", "pi0_p32", "pi0_n1_cl", "pi0_n1_glu", "pi0_n1_cl2",
+                 "pi0_glu", "pi0_mk320")
 
 
 # ------------------------------------------------------------------------------------------------

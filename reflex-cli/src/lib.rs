@@ -24,6 +24,7 @@ pub mod commands;
 pub mod device;
 pub mod error;
 pub mod inputs;
+pub mod kernel_args;
 pub mod plot;
 pub mod progress;
 pub mod sched;

@@ -250,6 +250,39 @@ pub(crate) fn linear(
     })
 }
 
+/// The tensor-core GEMM's plan for `[m, n, k]` (row-major operands, no bias) on `device` as
+/// [`crate::linear`] makes it: the device's multiprocessors times
+/// [`crate::gemm_ctas_per_sm`], splits summed in a cluster per [`crate::gemm_cluster_reduce`].
+pub(crate) fn gemm_plan(
+    device: &Device,
+    [m, n, k]: [usize; 3],
+    f16: Option<bool>,
+) -> Option<crate::tc_plan::TcGemmPlan> {
+    let sms = match device.as_dispatch() {
+        DispatchDevice::Cube(d) => crate::kernels::precompiled::sms(&d.client()),
+        #[allow(unreachable_patterns)]
+        _ => return None,
+    };
+    crate::tc_plan::TcGemmPlan::new(
+        [m, n, k],
+        k,
+        n,
+        false,
+        f16.unwrap_or(false),
+        sms * crate::switch::gemm_ctas_per_sm(),
+    )
+    .map(|p| p.with_cluster(crate::switch::gemm_cluster_reduce()))
+}
+
+/// [`crate::gemm::linear_glu`]'s kernel: `x` `[M, K]`, `w` `[K, 2·H]` → `[M, H]`.
+pub(crate) fn linear_glu(x: Tensor<2>, w: Tensor<2>, act: GluActivation) -> Tensor<2> {
+    Tensor::from_dispatch(<Dispatch as FusedOps>::linear_glu(
+        x.into_dispatch(),
+        w.into_dispatch(),
+        act,
+    ))
+}
+
 /// Whether the attention kernel handles `q`'s head dim on its device.
 pub(crate) fn attention_supported(q: &Tensor<4>) -> bool {
     crate::kernels::attention::supported(q.dims()[3], plane_of(&q.device()))

@@ -118,6 +118,48 @@ pub fn linear<const R: usize>(lin: &Linear, x: Tensor<R>) -> Tensor<R> {
     lin.forward(x)
 }
 
+/// `act(gate)·up` of a packed `[gate | up]` projection `lin` (`[K, 2·M]`, no bias) in one GEMM,
+/// the GLU in its epilogue, where that runs: CUDA with [`crate::set_gemm_glu`] on, the
+/// tensor-core GEMM (fewer rows than [`crate::cublaslt_min_rows`], or cuBLASLt off), `2·M` a
+/// multiple of 16, and a plan that needs no split workspace (no split, or
+/// [`crate::set_gemm_cluster_reduce`] on). `None` elsewhere: the caller runs [`linear`] then
+/// [`crate::glu`], which the fused path matches rounding for rounding.
+///
+/// # Shapes
+/// - `x`: `[..., K]` → `[..., M]`
+pub fn linear_glu<const R: usize>(
+    lin: &Linear,
+    x: &Tensor<R>,
+    act: crate::GluActivation,
+) -> Option<Tensor<R>> {
+    #[cfg(feature = "cuda")]
+    {
+        let w = lin.weight.val();
+        let dims = x.dims();
+        let k = dims[R - 1];
+        let rows = dims[..R - 1].iter().product::<usize>();
+        let [_, n] = w.dims();
+        let cublas = crate::switch::cublaslt_enabled() && rows >= crate::cublaslt_min_rows();
+        if crate::switch::gemm_glu()
+            && !cublas
+            && lin.bias.is_none()
+            && crate::switch::tensor_cores_enabled()
+            && crate::switch::use_kernel(x)
+            && tensor_core_fits(x, &w, None)
+            && crate::cube::gemm_plan(&x.device(), [rows, n, k], None)
+                .and_then(|p| p.with_glu(act))
+                .is_some()
+        {
+            let y = crate::cube::linear_glu(x.clone().reshape([rows, k]), w, act);
+            let mut out = dims;
+            out[R - 1] = n / 2;
+            return Some(y.reshape(out));
+        }
+    }
+    let _ = (lin, x, act);
+    None
+}
+
 /// `w` stored row-major: on a kernel device with fused kernels on, a contiguous copy when `w` is
 /// a view, once, where later kernels would otherwise read the view strided or copy it on every
 /// call (the loader's transposed checkpoint matrices; SigLIP's transposed patch grid, which

@@ -114,7 +114,7 @@ pub use activation::activation;
 pub use attention::{attention_mask, dynamic_attention};
 pub use cublas::{CublasReason, CublasStatus, cublaslt_status};
 pub use error::KernelError;
-pub use gemm::{CUBLASLT_MIN_ROWS, GemmStrategy, linear, matmul, row_major};
+pub use gemm::{CUBLASLT_MIN_ROWS, GemmStrategy, linear, linear_glu, matmul, row_major};
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
 pub use layer_norm::{layer_norm, layer_norm_module};
 pub use merge::{GatherPlan, GatherRun, merge_gather};
@@ -128,8 +128,10 @@ pub use residual::gated_residual;
 pub use rope::rope;
 pub use switch::{
     attention_ctas_per_sm, attention_double_buffer, attention_min_keys, attention_partials_16bit,
-    attention_s_chains4, cublaslt_enabled, cublaslt_min_rows, fused_enabled, is_kernel_device,
-    poison_outputs, set_attention_ctas_per_sm, set_attention_double_buffer, set_attention_min_keys,
-    set_attention_partials_16bit, set_attention_s_chains4, set_cublaslt, set_cublaslt_min_rows,
-    set_fused, set_tensor_cores, tensor_cores_enabled,
+    attention_s_chains4, cublaslt_enabled, cublaslt_min_rows, fused_enabled, gemm_cluster_reduce,
+    gemm_ctas_per_sm, gemm_glu, is_kernel_device, poison_outputs, set_attention_ctas_per_sm,
+    set_attention_double_buffer, set_attention_min_keys, set_attention_partials_16bit,
+    set_attention_s_chains4, set_cublaslt, set_cublaslt_min_rows, set_fused,
+    set_gemm_cluster_reduce, set_gemm_ctas_per_sm, set_gemm_glu, set_tensor_cores,
+    tensor_cores_enabled,
 };

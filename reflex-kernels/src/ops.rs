@@ -148,6 +148,15 @@ pub trait FusedOps: Backend {
         cublas: bool,
     ) -> FloatTensor<Self>;
 
+    /// [`FusedOps::linear`] of a packed `[gate | up]` weight `w` `[K, 2·H]` with `act(gate)·up`
+    /// in the epilogue → `[M, H]` (the roundings of the GEMM, then [`FusedOps::glu`]). The caller
+    /// checks that the plan takes it (`TcGemmPlan::with_glu`).
+    fn linear_glu(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        act: GluActivation,
+    ) -> FloatTensor<Self>;
+
     /// Attention over every key: `q` `[B, Tq, H, hd]`, `k`/`v` `[B, Tk, KV, hd]`, scale
     /// `hd^-0.5` → `[B, Tq, H, hd]`.
     fn attention(

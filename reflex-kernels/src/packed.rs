@@ -299,6 +299,9 @@ impl PackedGateUp {
                 let [d_in, m2] = l.weight.dims();
                 crate::error::check_last("h", &h, d_in)?;
                 let m = m2 / 2;
+                if let Some(y) = crate::gemm::linear_glu(l, &h, self.activation) {
+                    return Ok(y);
+                }
                 let both = crate::linear(l, h);
                 glu(
                     both.clone().narrow(R - 1, 0, m),

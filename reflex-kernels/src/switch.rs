@@ -16,6 +16,9 @@ static ATTN_PART16: AtomicBool = AtomicBool::new(true);
 static ATTN_CHAINS4: AtomicBool = AtomicBool::new(false);
 static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(true);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
+static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
+static GEMM_GLU: AtomicBool = AtomicBool::new(false);
+static GEMM_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(1);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
 /// runs its [`reference`](crate::reference) on every device: an A/B switch for model-level
@@ -96,7 +99,7 @@ pub fn attention_min_keys() -> usize {
 /// Whether the tensor-core attention stores its split partials normalised in the operand type
 /// (bf16/f16) instead of f32, halving what the combine reads and the splits write (on by
 /// default). Each split's output is then rounded to the operand type once before the combine
-/// weighs it. An A/B knob (`reflex bench --attn-partials-f32` turns it off).
+/// weighs it. An A/B knob (`reflex bench --attn-partials f32` turns it off).
 pub fn set_attention_partials_16bit(enabled: bool) {
     ATTN_PART16.store(enabled, Ordering::Relaxed);
 }
@@ -121,7 +124,7 @@ pub fn attention_s_chains4() -> bool {
 /// Whether the tensor-core attention runs its double-buffered kernel (half of Q in registers, two
 /// K/V slots, one barrier per tile) where the head dim pads to 128 or more (on by default; off,
 /// the single-buffered kernel). The arithmetic per tile is the same. An A/B knob (`reflex bench
-/// --attn-single-buffer` turns it off).
+/// --attn-buffering single` turns it off).
 pub fn set_attention_double_buffer(enabled: bool) {
     ATTN_DOUBLE_BUFFER.store(enabled, Ordering::Relaxed);
 }
@@ -129,6 +132,45 @@ pub fn set_attention_double_buffer(enabled: bool) {
 /// Whether the attention runs double-buffered (see [`set_attention_double_buffer`]).
 pub fn attention_double_buffer() -> bool {
     ATTN_DOUBLE_BUFFER.load(Ordering::Relaxed)
+}
+
+/// Whether the tensor-core GEMM sums its K splits inside one thread-block cluster (sm_90;
+/// distributed shared memory, no f32 workspace, no reduce kernel) instead of with a second
+/// kernel (off by default). The sum runs in the same split order, so the bits do not change.
+/// An A/B knob (`reflex bench --gemm-reduce cluster`).
+pub fn set_gemm_cluster_reduce(enabled: bool) {
+    GEMM_CLUSTER.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the GEMM's splits sum in a cluster (see [`set_gemm_cluster_reduce`]).
+pub fn gemm_cluster_reduce() -> bool {
+    GEMM_CLUSTER.load(Ordering::Relaxed)
+}
+
+/// Whether a packed gate/up projection on the tensor-core GEMM writes `act(gate)·up` from its
+/// epilogue instead of both halves for a separate GLU kernel (off by default; the roundings are
+/// the two kernels'). Only where the GEMM needs no split workspace: no split, or
+/// [`set_gemm_cluster_reduce`] on. An A/B knob (`reflex bench --gemm-glu`).
+pub fn set_gemm_glu(enabled: bool) {
+    GEMM_GLU.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the gate/up GEMM fuses the GLU (see [`set_gemm_glu`]).
+pub fn gemm_glu() -> bool {
+    GEMM_GLU.load(Ordering::Relaxed)
+}
+
+/// Sets how many GEMM CTAs per multiprocessor the tensor-core GEMM's split planner aims at
+/// (default 1; 0 is taken as 1): more splits keep more weight bytes in flight for the expert's
+/// few rows, for more partials to sum. An A/B knob (`reflex bench --gemm-ctas-per-sm`); the
+/// results change only in f32 summation order.
+pub fn set_gemm_ctas_per_sm(ctas: usize) {
+    GEMM_CTAS_PER_SM.store(ctas.max(1), Ordering::Relaxed);
+}
+
+/// The GEMM planner's CTAs per multiprocessor (see [`set_gemm_ctas_per_sm`]).
+pub fn gemm_ctas_per_sm() -> usize {
+    GEMM_CTAS_PER_SM.load(Ordering::Relaxed)
 }
 
 /// Self-test aid: while on, every output a kernel allocates is filled with NaN before the

@@ -74,7 +74,16 @@ pub struct TcGemmPlan {
     pub has_bias: bool,
     /// f16 operands (bf16 otherwise).
     pub f16: bool,
+    /// The splits of one output tile sum in a thread-block cluster (no workspace, no reduce
+    /// kernel); only with `splits` in `2..=`[`MAX_CLUSTER_SPLITS`].
+    pub cluster: bool,
+    /// The gated activation fused into the epilogue: `w` is a packed `[gate | up]` and the
+    /// output `[M, N/2]` is `act(gate)·up`; only without splits or with `cluster`.
+    pub glu: Option<crate::GluActivation>,
 }
+
+/// Most splits one cluster sums (the portable cluster size).
+pub const MAX_CLUSTER_SPLITS: usize = 8;
 
 /// Most K splits (each split's partials are `M·N` f32 written and read once more).
 const MAX_SPLITS: usize = 16;
@@ -123,7 +132,60 @@ impl TcGemmPlan {
             splits,
             has_bias,
             f16,
+            cluster: false,
+            glu: None,
         })
+    }
+
+    /// The same problem with its splits summed in a cluster (`true`) or by the reduce kernel.
+    /// A plan of more splits than a cluster holds is re-split into
+    /// [`MAX_CLUSTER_SPLITS`]; one without splits, or whose tile's f32 partials do not fit in
+    /// its A stages (the wide tile), is left as it is.
+    pub fn with_cluster(mut self, cluster: bool) -> Self {
+        let t = self.tile;
+        let fits = t.bm * (t.bn + 8) * 4 <= t.stages * t.bm * t.bk * 2;
+        if !cluster || self.splits == 1 || !fits {
+            self.cluster = false;
+            return self;
+        }
+        if self.splits > MAX_CLUSTER_SPLITS {
+            let k_tiles = self.k.div_ceil(t.bk);
+            let per_split = k_tiles.div_ceil(MAX_CLUSTER_SPLITS);
+            self.ksplit = per_split * t.bk;
+            self.splits = k_tiles.div_ceil(per_split);
+        }
+        self.cluster = self.splits > 1;
+        self
+    }
+
+    /// The same problem with `act(gate)·up` fused into the epilogue (`w` packed `[gate | up]`),
+    /// or `None` when the kernel cannot: `N` not a multiple of 16, or splits summed by the
+    /// reduce kernel (see [`TcGemmPlan::with_cluster`]).
+    pub fn with_glu(mut self, act: crate::GluActivation) -> Option<Self> {
+        if !self.n.is_multiple_of(16) || (self.splits > 1 && !self.cluster) {
+            return None;
+        }
+        self.glu = Some(act);
+        Some(self)
+    }
+
+    /// Columns of the output: `N`, or `N/2` with a GLU.
+    pub fn out_cols(&self) -> usize {
+        if self.glu.is_some() {
+            self.n / 2
+        } else {
+            self.n
+        }
+    }
+
+    /// f32 elements of the split workspace the reduce kernel sums; 0 when there is none (no
+    /// splits, or a cluster).
+    pub fn workspace_len(&self) -> usize {
+        if self.splits > 1 && !self.cluster {
+            self.splits * self.m * self.n
+        } else {
+            0
+        }
     }
 
     /// The GEMM kernel's grid: `(N tiles, M tiles, splits)`.
@@ -160,6 +222,15 @@ impl TcGemmPlan {
             ("SPLITS", self.splits),
             ("HAS_BIAS", self.has_bias as usize),
             ("F16", self.f16 as usize),
+            ("CLUSTER", self.cluster as usize),
+            (
+                "GLU",
+                match self.glu {
+                    None => 0,
+                    Some(crate::GluActivation::GeluTanh) => 1,
+                    Some(crate::GluActivation::Silu) => 2,
+                },
+            ),
         ];
         values
             .iter()
@@ -493,6 +564,47 @@ mod tests {
         let text = p.defines();
         assert_defines_match(include_str!("kernels/gemm_tc.cu"), &text);
         assert!(text.contains("#define SPLITS 8\n") && text.contains("#define HAS_BIAS 1\n"));
+    }
+
+    #[test]
+    fn cluster_plans_sum_their_splits_without_a_workspace() {
+        use crate::GluActivation::{GeluTanh, Silu};
+        let plan = |[m, n, k]: [usize; 3], slots| {
+            TcGemmPlan::new([m, n, k], k, n, false, false, slots).unwrap()
+        };
+        // o_proj: 8 splits, a workspace for the reduce kernel; in a cluster, none.
+        let p = plan([51, 1024, 2048], H100_SMS);
+        assert_eq!((p.splits, p.workspace_len()), (8, 8 * 51 * 1024));
+        let c = p.with_cluster(true);
+        assert!(c.cluster);
+        assert_eq!((c.splits, c.ksplit, c.workspace_len()), (8, p.ksplit, 0));
+        assert!(c.defines().contains("#define CLUSTER 1\n"));
+        assert_eq!(c.with_cluster(false), p);
+        // More splits than a cluster holds are re-split into 8, still covering K once.
+        let wide_k = plan([8, 64, 8192], 4 * H100_SMS);
+        assert_eq!(wide_k.splits, MAX_SPLITS);
+        let c = wide_k.with_cluster(true);
+        assert_eq!(c.splits, MAX_CLUSTER_SPLITS);
+        check_cover(&c);
+        // No split, or the wide tile (its f32 tile does not fit in its A stages): no cluster.
+        assert!(!plan([51, 8192, 1024], H100_SMS).with_cluster(true).cluster);
+        let wide = plan([100, 64, 4096], H100_SMS);
+        assert!(wide.splits > 1 && wide.tile == TcTile::WIDE);
+        assert!(!wide.with_cluster(true).cluster);
+        // The GLU: without splits, or with a cluster; never with the reduce kernel.
+        let gate_up = plan([51, 8192, 1024], H100_SMS).with_glu(GeluTanh).unwrap();
+        assert_eq!(gate_up.out_cols(), 4096);
+        assert!(gate_up.defines().contains("#define GLU 1\n"));
+        let split = plan([51, 8192, 1024], 2 * H100_SMS);
+        assert_eq!(split.splits, 3);
+        assert!(split.with_glu(Silu).is_none());
+        let glu = split.with_cluster(true).with_glu(Silu).unwrap();
+        assert!(glu.defines().contains("#define GLU 2\n"));
+        assert_eq!(glu.workspace_len(), 0);
+        assert!(
+            plan([51, 8200, 1024], H100_SMS).with_glu(Silu).is_none(),
+            "N % 16"
+        );
     }
 
     fn pi0_attention(tk: usize) -> TcAttentionPlan {

@@ -39,6 +39,12 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         "--attn-partials".as_ref(),
         "f32".as_ref(),
         "--attn-s-chains4".as_ref(),
+        "--gemm-reduce".as_ref(),
+        "cluster".as_ref(),
+        "--gemm-glu".as_ref(),
+        "fused".as_ref(),
+        "--gemm-ctas-per-sm".as_ref(),
+        "2".as_ref(),
         "--no-capture-observe".as_ref(),
     ]);
     assert_eq!(r.exit, Exit::Ok, "{}", r.all());
@@ -71,6 +77,10 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert_eq!(j["attn_double_buffer"], false);
     assert_eq!(j["attn_partials_16bit"], false);
     assert_eq!(j["attn_s_chains4"], true);
+    // And the GEMM's (defaults: the reduce kernel, a separate GLU, 1 CTA per SM).
+    assert_eq!(j["gemm_cluster_reduce"], true);
+    assert_eq!(j["gemm_glu"], true);
+    assert_eq!(j["gemm_ctas_per_sm"], 2);
     assert_eq!(j["tensor_cores"], false);
     // Graphs are recorded on `cuda` only: nothing is recorded on the CPU.
     assert_eq!(by("Reflex")["encode_replays"], 0);
@@ -146,6 +156,8 @@ fn bad_bench_flags_are_refused_before_any_work() {
         vec!["bench".into(), "--windows".into(), "1,0".into()],
         vec!["bench".into(), "--chunk-sizes".into(), "0".into()],
         vec!["bench".into(), "--device".into(), "cuda".into()],
+        vec!["bench".into(), "--gemm-reduce".into(), "atomic".into()],
+        vec!["bench".into(), "--gemm-ctas-per-sm".into(), "0".into()],
     ] {
         let args: Vec<std::ffi::OsString> = args;
         let r = reflex(&args);

@@ -94,6 +94,9 @@ pub struct BenchArgs {
     /// A/B knob.
     #[arg(long, value_enum)]
     pub attn_buffering: Option<AttnBuffering>,
+    /// The tensor-core GEMM's A/B knobs.
+    #[command(flatten)]
+    pub gemm_args: crate::kernel_args::GemmArgs,
     /// Run every chunk's loop op by op instead of replaying it as a recorded CUDA graph (the
     /// graph is the default on `cuda`; the CPU never records).
     #[arg(long)]
@@ -282,6 +285,12 @@ pub struct BenchReport {
     pub attn_s_chains4: bool,
     /// Whether the attention ran double-buffered (`--attn-buffering`).
     pub attn_double_buffer: bool,
+    /// Whether the GEMM's splits summed in a cluster (`--gemm-reduce`).
+    pub gemm_cluster_reduce: bool,
+    /// Whether the gate/up GEMM fused the GLU (`--gemm-glu`).
+    pub gemm_glu: bool,
+    /// The GEMM planner's CTAs per multiprocessor (`--gemm-ctas-per-sm`).
+    pub gemm_ctas_per_sm: usize,
 }
 
 /// `--attn-partials`.
@@ -362,6 +371,7 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     if let Some(b) = args.attn_buffering {
         reflex_kernels::set_attention_double_buffer(b == AttnBuffering::Double);
     }
+    args.gemm_args.apply();
     let (setup, model) = match &args.random {
         Some(name) => Setup::random(name, args.weights_seed, &device, args.dtype)?,
         None => {
@@ -560,6 +570,9 @@ fn go<M: StreamingModel + 'static>(
         attn_partials_16bit: reflex_kernels::attention_partials_16bit(),
         attn_s_chains4: reflex_kernels::attention_s_chains4(),
         attn_double_buffer: reflex_kernels::attention_double_buffer(),
+        gemm_cluster_reduce: reflex_kernels::gemm_cluster_reduce(),
+        gemm_glu: reflex_kernels::gemm_glu(),
+        gemm_ctas_per_sm: reflex_kernels::gemm_ctas_per_sm(),
     })
 }
 

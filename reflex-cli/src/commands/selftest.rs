@@ -52,6 +52,9 @@ pub struct SelftestArgs {
     /// failure of the recording apart from one of the kernels.
     #[arg(long)]
     pub no_capture: bool,
+    /// The tensor-core GEMM's A/B knobs (as `reflex bench`'s).
+    #[command(flatten)]
+    pub gemm_args: crate::kernel_args::GemmArgs,
     /// Also write the rows as JSON to this file.
     #[arg(long, value_name = "PATH")]
     pub json: Option<std::path::PathBuf>,
@@ -101,6 +104,7 @@ pub fn run(args: &SelftestArgs, io: &mut Io<'_>) -> Result<()> {
     let device = args.device.device()?;
     let cpu = DeviceArg::Cpu.device()?;
     reflex_kernels::set_fused(!args.unfused);
+    args.gemm_args.apply();
     let mut rows = Vec::new();
     for arch in &args.archs {
         io.note(format!("selftest: {arch} on the CPU oracle (f32)"));

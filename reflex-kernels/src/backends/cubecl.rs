@@ -304,6 +304,31 @@ impl FusedOps for CubeBackend {
         linear(x, w, Some(bias), cublas)
     }
 
+    fn linear_glu(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        act: GluActivation,
+    ) -> FloatTensor<Self> {
+        let x = row_major_16b(x);
+        let w = row_major_16b(w);
+        let (m, k, lda) = rows_of(&x);
+        let (_, n, ldb) = rows_of(&w);
+        let plan = gemm_plan([m, n, k], lda, ldb, false, x.dtype == DType::F16, &x.client)
+            .with_glu(act)
+            .expect("linear_glu: the caller checked that the plan takes the GLU");
+        let out = empty_like(&x, vec![m, plan.out_cols()], x.dtype);
+        gemm_tc::launch_tc_gemm(
+            &x.client.clone(),
+            &plan,
+            x.handle.clone(),
+            w.handle.clone(),
+            None,
+            out.handle.clone(),
+            None,
+        );
+        out
+    }
+
     fn attention(
         q: FloatTensor<Self>,
         k: FloatTensor<Self>,
@@ -533,16 +558,14 @@ fn linear(x: CubeTensor, w: CubeTensor, bias: Option<CubeTensor>, cublas: bool) 
     let (m, k, lda) = rows_of(&x);
     let (_, n, ldb) = rows_of(&w);
     let client = x.client.clone();
-    let sms = precompiled::sms(&client);
     let f16 = x.dtype == DType::F16;
-    let plan = TcGemmPlan::new([m, n, k], lda, ldb, bias.is_some(), f16, sms)
-        .expect("linear: K and N are multiples of 8 and the layouts were made to fit");
+    let plan = gemm_plan([m, n, k], lda, ldb, bias.is_some(), f16, &client);
     let out = empty_like(&x, vec![m, n], x.dtype);
     let lt = LtProblem::row_major([m, n, k], lda, ldb, bias.is_some(), f16);
     if cublas && crate::cublas::try_gemm(&x, &w, bias.as_ref(), &out, &lt) {
         return out;
     }
-    let workspace = (plan.splits > 1).then(|| workspace(&x, plan.splits * m * n));
+    let workspace = (plan.workspace_len() > 0).then(|| workspace(&x, plan.workspace_len()));
     gemm_tc::launch_tc_gemm(
         &client,
         &plan,
@@ -553,6 +576,22 @@ fn linear(x: CubeTensor, w: CubeTensor, bias: Option<CubeTensor>, cublas: bool) 
         workspace.map(|ws| ws.handle),
     );
     out
+}
+
+/// The tensor-core GEMM's plan as the switches set it: splits for the device's multiprocessors
+/// times [`crate::gemm_ctas_per_sm`], summed in a cluster per [`crate::gemm_cluster_reduce`].
+fn gemm_plan(
+    mnk: [usize; 3],
+    lda: usize,
+    ldb: usize,
+    has_bias: bool,
+    f16: bool,
+    client: &cubecl::prelude::Client,
+) -> TcGemmPlan {
+    let slots = precompiled::sms(client) * crate::switch::gemm_ctas_per_sm();
+    TcGemmPlan::new(mnk, lda, ldb, has_bias, f16, slots)
+        .expect("linear: K and N are multiples of 8 and the layouts were made to fit")
+        .with_cluster(crate::switch::gemm_cluster_reduce())
 }
 
 fn modulation(cond: CubeTensor, weight: CubeTensor, bias: Option<CubeTensor>) -> CubeTensor {

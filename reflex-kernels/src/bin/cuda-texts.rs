@@ -8,6 +8,7 @@
 
 use std::path::PathBuf;
 
+use reflex_kernels::GluActivation;
 use reflex_kernels::tc_plan::{
     ATTN_CTAS_PER_SM, ATTN_MIN_KEYS_PER_SPLIT, TcAttentionPlan, TcGemmPlan,
 };
@@ -20,6 +21,25 @@ const SMS: usize = 132;
 
 fn gemm(name: &str, [m, n, k]: [usize; 3], bias: bool, f16: bool) -> (String, String) {
     let plan = TcGemmPlan::new([m, n, k], k, n, bias, f16, SMS).expect("a GEMM plan");
+    (name.to_string(), plan.defines() + COMMON + GEMM)
+}
+
+/// A GEMM with its splits summed in a cluster, its GLU fused, `ctas` CTAs per multiprocessor
+/// aimed at.
+fn gemm_cluster(
+    name: &str,
+    [m, n, k]: [usize; 3],
+    bias: bool,
+    glu: Option<GluActivation>,
+    ctas: usize,
+) -> (String, String) {
+    let plan = TcGemmPlan::new([m, n, k], k, n, bias, false, SMS * ctas)
+        .expect("a GEMM plan")
+        .with_cluster(true);
+    let plan = match glu {
+        Some(act) => plan.with_glu(act).expect("a GLU plan"),
+        None => plan,
+    };
     (name.to_string(), plan.defines() + COMMON + GEMM)
 }
 
@@ -39,6 +59,28 @@ fn main() {
         gemm("gemm_expert_gate_up", [51, 8192, 1024], false, false),
         gemm("gemm_prefix_gate_up", [560, 32768, 2048], false, false),
         gemm("gemm_siglip_fc1_bias_f16", [512, 4304, 1152], true, true),
+        gemm_cluster("gemm_expert_down_cluster", [51, 1024, 4096], false, None, 1),
+        gemm_cluster(
+            "gemm_expert_qkv_cluster_bias",
+            [51, 2560, 1024],
+            true,
+            None,
+            1,
+        ),
+        gemm_cluster(
+            "gemm_expert_gate_up_glu",
+            [51, 8192, 1024],
+            false,
+            Some(GluActivation::GeluTanh),
+            1,
+        ),
+        gemm_cluster(
+            "gemm_expert_gate_up_glu_cluster2",
+            [51, 8192, 1024],
+            true,
+            Some(GluActivation::Silu),
+            2,
+        ),
     ];
     for (tk, n) in [(611, "n1"), (5651, "n10")] {
         for (part16, chains4, db, v) in [

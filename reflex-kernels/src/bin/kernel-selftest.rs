@@ -7,7 +7,7 @@
 //! f32 1e-5, bf16 1e-2; 2e-3 in f32 where burn's matmul is part of the computation (its f32
 //! path may run on TF32 tensor cores). Prints a table, writes JSON, exits non-zero on failure.
 //!
-//! Usage: `kernel-selftest [--seed N] [--json PATH] [--quick] [--only GROUP] [--dtype f32|bf16]
+//! Usage: `kernel-selftest [--seed N] [--json PATH] [--quick] [--only GROUP[,GROUP…]] [--dtype f32|bf16]
 //! [--device cuda|cpu]` (groups: rms_norm, adaptive, layer_norm, glu, activation, residual, rope,
 //! merge, attention, packed, gemm; `--quick` drops the largest shapes; `--device cpu`, with the
 //! `cubecl-cpu` feature, runs everything on cubecl's CPU runtime through burn's cubecl backend)
@@ -956,7 +956,28 @@ impl Suite {
                         "[{m}, {k}]·[{k}, {n}]{}",
                         if with_bias { " + b" } else { "" }
                     );
-                    self.record(group, case, dt, &got, &r, &want, true);
+                    self.record(group, case.clone(), dt, &got, &r, &want, true);
+                    if !cublas {
+                        // Splits summed in a cluster: the reduce kernel's bits; and twice the
+                        // splits (two CTAs per SM aimed at), summed in a cluster.
+                        let cluster = gemm_variant(true, false, 1, || {
+                            host(reflex_kernels::linear(&lin, x.clone()))
+                        });
+                        self.record_tol(
+                            "linear tc cluster",
+                            format!("{case} = reduce kernel, bits"),
+                            dt,
+                            &cluster,
+                            &got,
+                            &got,
+                            f64::MIN_POSITIVE,
+                        );
+                        let two = gemm_variant(true, false, 2, || {
+                            host(reflex_kernels::linear(&lin, x.clone()))
+                        });
+                        let c2 = format!("{case}, 2 CTAs/SM");
+                        self.record("linear tc cluster", c2, dt, &two, &r, &want, true);
+                    }
                     if m == 130 {
                         // The same rows as [2, 65, K]; and the weight as a column view of a wider one.
                         let got3 =
@@ -1046,7 +1067,8 @@ impl Suite {
         let r = host(reference::glu(
             xf.clone()
                 .matmul(f32_tensor(&gw, [EXPERT, EXPERT_MLP], &dev)),
-            xf.matmul(f32_tensor(&uw, [EXPERT, EXPERT_MLP], &dev)),
+            xf.clone()
+                .matmul(f32_tensor(&uw, [EXPERT, EXPERT_MLP], &dev)),
             GluActivation::GeluTanh,
         ));
         let gl = oracle::linear(&widen(&xv), &widen(&gw), None, EXPERT, EXPERT_MLP);
@@ -1061,6 +1083,52 @@ impl Suite {
             &want,
             true,
         );
+        // The GLU in the GEMM's epilogue: without splits, and with three splits summed in a
+        // cluster (two CTAs per SM aimed at); both activations.
+        for (act, acts) in [
+            (GluActivation::GeluTanh, "gelu"),
+            (GluActivation::Silu, "silu"),
+        ] {
+            let mlp = PackedGateUp::new(
+                Linear {
+                    weight: Param::from_tensor(
+                        f32_tensor(&gw, [EXPERT, EXPERT_MLP], &dev).cast(dtype),
+                    ),
+                    bias: None,
+                },
+                Linear {
+                    weight: Param::from_tensor(
+                        f32_tensor(&uw, [EXPERT, EXPERT_MLP], &dev).cast(dtype),
+                    ),
+                    bias: None,
+                },
+                act,
+            )
+            .unwrap();
+            let r = host(reference::glu(
+                xf.clone()
+                    .matmul(f32_tensor(&gw, [EXPERT, EXPERT_MLP], &dev)),
+                xf.clone()
+                    .matmul(f32_tensor(&uw, [EXPERT, EXPERT_MLP], &dev)),
+                act,
+            ));
+            let want = oracle::glu(&gl, &ul, act);
+            let xd = f32_tensor(&xv, [DYN, EXPERT], &dev).cast(dtype);
+            for (cluster, ctas, v) in [(false, 1, "one split"), (true, 2, "3 splits, cluster")] {
+                let got = gemm_variant(cluster, true, ctas, || {
+                    host(mlp.forward(xd.clone()).unwrap())
+                });
+                self.record(
+                    "gate_up glu epilogue",
+                    format!("[{DYN}, {EXPERT}] → {EXPERT_MLP} {acts}, {v}"),
+                    dtype,
+                    &got,
+                    &r,
+                    &want,
+                    true,
+                );
+            }
+        }
     }
 }
 
@@ -1131,7 +1199,7 @@ fn main() {
     for dtype in dtypes {
         println!("== {} ==", shared::dtype_name(dtype));
         for (name, group) in groups {
-            if only.as_ref().is_some_and(|o| o != name) {
+            if only.as_ref().is_some_and(|o| !o.split(',').any(|g| g == name)) {
                 continue;
             }
             // A panicking group (a kernel that fails to compile or launch) is a failed check; the
@@ -1223,6 +1291,24 @@ fn gemm_group(cublas: bool, rows: usize) -> &'static str {
         (true, _) => "linear (cuBLASLt did not run: tensor-core)",
         (false, _) => "linear tensor-core",
     }
+}
+
+/// Runs `f` with the GEMM's variant switches set (splits summed in a cluster, the GLU in the
+/// gate/up epilogue, CTAs per SM the split planner aims at), then restores them.
+fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T) -> T {
+    let was = (
+        reflex_kernels::gemm_cluster_reduce(),
+        reflex_kernels::gemm_glu(),
+        reflex_kernels::gemm_ctas_per_sm(),
+    );
+    reflex_kernels::set_gemm_cluster_reduce(cluster);
+    reflex_kernels::set_gemm_glu(glu);
+    reflex_kernels::set_gemm_ctas_per_sm(ctas);
+    let y = f();
+    reflex_kernels::set_gemm_cluster_reduce(was.0);
+    reflex_kernels::set_gemm_glu(was.1);
+    reflex_kernels::set_gemm_ctas_per_sm(was.2);
+    y
 }
 
 /// Runs `f` with the attention kernel's variant switches set, then restores them.

@@ -6,14 +6,21 @@
 //
 // The host (`gemm_tc.rs`) prepends the `#define`s: the tile (BM BN BK), the warp tile (WM WN),
 // STAGES, the problem (M N K, row strides LDA LDB), KSPLIT (K per split, a multiple of BK),
-// SPLITS, HAS_BIAS, F16 (0 = bf16). With SPLITS > 1 the kernel writes f32 partials
-// `[SPLITS, M, N]` and `reflex_gemm_reduce` sums them. Shapes need K, N, LDA, LDB multiples of 8
-// and 16-byte aligned operands (the host checks); rows and columns past M, N, K are zero-filled
-// on load and never stored.
+// SPLITS, HAS_BIAS, F16 (0 = bf16), CLUSTER, GLU. With SPLITS > 1 and CLUSTER 0 the kernel
+// writes f32 partials `[SPLITS, M, N]` and `reflex_gemm_reduce` sums them; with CLUSTER 1 the
+// SPLITS CTAs of one output tile form a thread-block cluster (sm_90) and sum their partials
+// through distributed shared memory, in split order as the reduce kernel does, so the result is
+// the same bits without the workspace or the second launch. GLU 1 (tanh GELU) or 2 (SiLU): `w`
+// is a packed `[gate | up]` (N = 2·H columns) and the kernel writes `act(gate)·up` `[M, H]`, with
+// the roundings of the GEMM then the GLU kernel (each branch rounded with its bias, the
+// activation rounded, the product rounded). Shapes need K, N, LDA, LDB multiples of 8 (16 for N
+// with GLU) and 16-byte aligned operands (the host checks); rows and columns past M, N, K are
+// zero-filled on load and never stored.
 
 #if !defined(BM) || !defined(BN) || !defined(BK) || !defined(WM) || !defined(WN) || \
     !defined(STAGES) || !defined(M) || !defined(N) || !defined(K) || !defined(LDA) || \
-    !defined(LDB) || !defined(KSPLIT) || !defined(SPLITS) || !defined(HAS_BIAS) || !defined(F16)
+    !defined(LDB) || !defined(KSPLIT) || !defined(SPLITS) || !defined(HAS_BIAS) || \
+    !defined(F16) || !defined(CLUSTER) || !defined(GLU)
 #error "gemm_tc.cu: the host defines every parameter (tc_plan.rs)"
 #endif
 
@@ -29,6 +36,16 @@ static_assert(NT % 2 == 0, "two n8 tiles per ldmatrix.x4.trans");
 static_assert(ACH == 4 || ACH >= 8, "A rows of 64 or 128+ bytes");
 static_assert(BCH >= 8, "B rows of 128+ bytes");
 static_assert((BM * ACH) % THREADS == 0 && (BK * BCH) % THREADS == 0, "whole copy rounds");
+// The f32 tile the cluster sums, rows padded by 8 floats (conflict-free float2 stores).
+#define CLD (BN + 8)
+static_assert(!CLUSTER || (SPLITS > 1 && SPLITS <= 8), "a portable cluster of the splits");
+static_assert(!CLUSTER || BM * CLD * 4 <= STAGES * BM * BK * 2, "the f32 tile fits in sA");
+static_assert(!GLU || (WN % 16 == 0 && N % 16 == 0), "gate and up halves of whole n8 tiles");
+static_assert(!GLU || SPLITS == 1 || CLUSTER, "a GLU sums its splits in the cluster");
+// GLU: output columns of the packed `[gate | up]`: the gate half, H; a CTA's output tile, OBN.
+#define GLU_H (N / 2)
+#define OBN (GLU ? BN / 2 : BN)
+#define OUT_N (GLU ? GLU_H : N)
 
 // 16-byte chunk `c` of smem row `r`, permuted so the 8 rows one ldmatrix reads hit 8 banks.
 __device__ __forceinline__ u32 swz_a(u32 r, u32 c) {
@@ -36,7 +53,41 @@ __device__ __forceinline__ u32 swz_a(u32 r, u32 c) {
 }
 __device__ __forceinline__ u32 swz_b(u32 r, u32 c) { return c ^ (r & 7); }
 
-extern "C" __global__ void __launch_bounds__(THREADS, 1)
+// GLU: smem column `s` of a tile (one warp's WN columns: WN/2 of gate, then the same WN/2 of up)
+// as (branch 0 gate / 1 up, output column within the tile).
+__device__ __forceinline__ u32 glu_branch(u32 s) { return (s % WN) / (WN / 2); }
+__device__ __forceinline__ u32 glu_col(u32 s) { return (s / WN) * (WN / 2) + s % (WN / 2); }
+
+// `v` rounded to the operand type and back.
+__device__ __forceinline__ float round16(float v) {
+    u16 h;
+#if F16
+    asm("cvt.rn.f16.f32 %0, %1;\n" : "=h"(h) : "f"(v));
+#else
+    asm("cvt.rn.bf16.f32 %0, %1;\n" : "=h"(h) : "f"(v));
+#endif
+    return to_f32(h);
+}
+
+// `act(g)·u` of two rounded branch values, as the GLU kernel computes it (the activation in f32,
+// rounded before the product).
+__device__ __forceinline__ float glu_value(float g, float u) {
+#if GLU == 1
+    const float inner = (g + g * g * g * 0.044715f) * 0.7978846f;
+    const float a = g * 0.5f * (tanhf(inner) + 1.0f);
+#else
+    const float a = g / (1.0f + expf(-g));
+#endif
+    return round16(a) * u;
+}
+
+#if CLUSTER
+#define CLUSTER_ATTR __cluster_dims__(1, 1, SPLITS)
+#else
+#define CLUSTER_ATTR
+#endif
+
+extern "C" __global__ void CLUSTER_ATTR __launch_bounds__(THREADS, 1)
     reflex_gemm_tc(const u16* __restrict__ A, const u16* __restrict__ B,
                    const u16* __restrict__ bias, void* __restrict__ out) {
     __shared__ __align__(128) u16 sA[STAGES][BM * BK];
@@ -77,8 +128,15 @@ extern "C" __global__ void __launch_bounds__(THREADS, 1)
         for (int i = 0; i < (BK * BCH) / THREADS; ++i) {
             const u32 idx = tid + i * THREADS;
             const u32 r = idx / BCH, c = idx % BCH;
-            const u32 gk = k0 + r, gn = n0 + c * 8;
+            const u32 gk = k0 + r;
+#if GLU
+            const u32 oc = n0 / 2 + glu_col(c * 8);
+            const u32 gn = glu_branch(c * 8) * GLU_H + oc;
+            const bool ok = gk < kend && oc < GLU_H;
+#else
+            const u32 gn = n0 + c * 8;
             const bool ok = gk < kend && gn < N;
+#endif
             const u16* src = B + (ok ? (size_t)gk * LDB + gn : 0);
             cp_async16(smem_addr(&sB[stage][r * BN + swz_b(r, c) * 8]), src, ok);
         }
@@ -133,12 +191,88 @@ extern "C" __global__ void __launch_bounds__(THREADS, 1)
 
     // Thread (g, t) of each m16n8 tile holds rows g and g + 8, columns 2t and 2t + 1.
     const u32 g = lane >> 2, t = lane & 3;
+#if CLUSTER
+    // Every split parks its f32 tile in its own shared memory; after the cluster barrier each
+    // CTA sums 1/SPLITS of the tile's quads over all splits, in split order.
+    __syncthreads();
+    float* sC = (float*)&sA[0][0];
 #pragma unroll
     for (int mi = 0; mi < MT; ++mi)
 #pragma unroll
-        for (int ni = 0; ni < NT; ++ni) {
+        for (int ni = 0; ni < NT; ++ni)
+#pragma unroll
+            for (int half = 0; half < 2; ++half) {
+                const u32 r = warp_m * WM + mi * 16 + g + 8 * half;
+                const u32 c = warp_n * WN + ni * 8 + 2 * t;
+                *(float2*)&sC[r * CLD + c] =
+                    make_float2(acc[mi][ni][2 * half], acc[mi][ni][2 * half + 1]);
+            }
+    cluster_sync();
+    const u32 base = smem_addr(sC);
+    constexpr u32 QUADS = BM * OBN / 4;
+    constexpr u32 QPER = (QUADS + SPLITS - 1) / SPLITS;
+    const u32 qend = min(QUADS, (split + 1) * QPER);
+    for (u32 q = split * QPER + tid; q < qend; q += THREADS) {
+        const u32 r = q / (OBN / 4), c = (q % (OBN / 4)) * 4;
+        const u32 row = m0 + r;
+        const u32 col = (GLU ? n0 / 2 : n0) + c;
+        if (row >= M || col >= OUT_N) continue;
+        // GLU: the gate quad's smem column and the up quad's, WN/2 to the right.
+        const u32 sc = GLU ? (c / (WN / 2)) * WN + c % (WN / 2) : c;
+        float4 s0 = ld_cluster4(cluster_map(base + (r * CLD + sc) * 4, 0));
+#pragma unroll
+        for (u32 p = 1; p < SPLITS; ++p) {
+            const float4 v = ld_cluster4(cluster_map(base + (r * CLD + sc) * 4, p));
+            s0.x += v.x;
+            s0.y += v.y;
+            s0.z += v.z;
+            s0.w += v.w;
+        }
+#if HAS_BIAS
+        s0.x += to_f32(bias[col]);
+        s0.y += to_f32(bias[col + 1]);
+        s0.z += to_f32(bias[col + 2]);
+        s0.w += to_f32(bias[col + 3]);
+#endif
+#if GLU
+        float4 s1 = ld_cluster4(cluster_map(base + (r * CLD + sc + WN / 2) * 4, 0));
+#pragma unroll
+        for (u32 p = 1; p < SPLITS; ++p) {
+            const float4 v = ld_cluster4(cluster_map(base + (r * CLD + sc + WN / 2) * 4, p));
+            s1.x += v.x;
+            s1.y += v.y;
+            s1.z += v.z;
+            s1.w += v.w;
+        }
+#if HAS_BIAS
+        s1.x += to_f32(bias[GLU_H + col]);
+        s1.y += to_f32(bias[GLU_H + col + 1]);
+        s1.z += to_f32(bias[GLU_H + col + 2]);
+        s1.w += to_f32(bias[GLU_H + col + 3]);
+#endif
+        s0.x = glu_value(round16(s0.x), round16(s1.x));
+        s0.y = glu_value(round16(s0.y), round16(s1.y));
+        s0.z = glu_value(round16(s0.z), round16(s1.z));
+        s0.w = glu_value(round16(s0.w), round16(s1.w));
+#endif
+        uint2 packed;
+        packed.x = pack2(s0.x, s0.y);
+        packed.y = pack2(s0.z, s0.w);
+        *(uint2*)((u16*)out + (size_t)row * OUT_N + col) = packed;
+    }
+    // No CTA leaves (and frees its shared memory) while another still reads it.
+    cluster_sync();
+#else
+#pragma unroll
+    for (int mi = 0; mi < MT; ++mi)
+#pragma unroll
+        for (int ni = 0; ni < (GLU ? NT / 2 : NT); ++ni) {
+#if GLU
+            const u32 col = n0 / 2 + warp_n * (WN / 2) + ni * 8 + 2 * t;
+#else
             const u32 col = n0 + warp_n * WN + ni * 8 + 2 * t;
-            if (col >= N) continue;
+#endif
+            if (col >= OUT_N) continue;
 #pragma unroll
             for (int half = 0; half < 2; ++half) {
                 const u32 row = m0 + warp_m * WM + mi * 16 + g + 8 * half;
@@ -152,10 +286,20 @@ extern "C" __global__ void __launch_bounds__(THREADS, 1)
                 v0 += to_f32(bias[col]);
                 v1 += to_f32(bias[col + 1]);
 #endif
-                ((u32*)out)[((size_t)row * N + col) / 2] = pack2(v0, v1);
+#if GLU
+                float u0 = acc[mi][ni + NT / 2][2 * half], u1 = acc[mi][ni + NT / 2][2 * half + 1];
+#if HAS_BIAS
+                u0 += to_f32(bias[GLU_H + col]);
+                u1 += to_f32(bias[GLU_H + col + 1]);
+#endif
+                v0 = glu_value(round16(v0), round16(u0));
+                v1 = glu_value(round16(v1), round16(u1));
+#endif
+                ((u32*)out)[((size_t)row * OUT_N + col) / 2] = pack2(v0, v1);
 #endif
             }
         }
+#endif
 }
 
 // Sums the SPLITS f32 partials `[SPLITS, M, N]` (plus the bias) into `out` `[M, N]`, four

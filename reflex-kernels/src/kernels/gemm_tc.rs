@@ -8,9 +8,11 @@ use crate::tc_plan::TcGemmPlan;
 
 const BODY: &str = concat!(include_str!("tc_common.cuh"), include_str!("gemm_tc.cu"));
 
-/// `out = x·w (+ bias)` per `plan`. `x`, `w`, `bias` and `out` are 16-bit buffers laid out as
-/// the plan says (rows of `lda`/`ldb` elements, 16-byte aligned); `out` is `[M, N]` contiguous.
-/// `workspace` (f32 `[splits, M, N]`) is given exactly when the plan splits K.
+/// `out = x·w (+ bias)` per `plan` (`act(gate)·up` with its GLU). `x`, `w`, `bias` and `out` are
+/// 16-bit buffers laid out as the plan says (rows of `lda`/`ldb` elements, 16-byte aligned);
+/// `out` is `[M, plan.out_cols()]` contiguous. `workspace` (f32 `[splits, M, N]`) is given
+/// exactly when the plan has one ([`TcGemmPlan::workspace_len`]: K split, summed by the reduce
+/// kernel rather than in a cluster).
 pub fn launch_tc_gemm(
     client: &Client,
     plan: &TcGemmPlan,
@@ -25,8 +27,8 @@ pub fn launch_tc_gemm(
     let kernel = |entry, threads| Precompiled::new(BODY, &defines, entry, threads);
     assert_eq!(
         workspace.is_some(),
-        plan.splits > 1,
-        "a workspace exactly when the plan splits K"
+        plan.workspace_len() > 0,
+        "a workspace exactly when the plan's splits need one"
     );
     match workspace {
         None => kernel("reflex_gemm_tc", plan.tile.threads() as u32).launch(

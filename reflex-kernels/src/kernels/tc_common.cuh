@@ -56,3 +56,25 @@ __device__ __forceinline__ float to_f32(u16 h) {
     return __uint_as_float(((u32)h) << 16);
 #endif
 }
+
+// Thread-block clusters (sm_90): a barrier over every thread of the cluster (release/acquire, so
+// shared-memory writes before it are visible to the cluster's reads after it), a local shared
+// address mapped into CTA `rank`'s window, and a 16-byte load through that window.
+__device__ __forceinline__ void cluster_sync() {
+    asm volatile("barrier.cluster.arrive.release.aligned;\n"
+                 "barrier.cluster.wait.acquire.aligned;\n" ::: "memory");
+}
+
+__device__ __forceinline__ u32 cluster_map(u32 addr, u32 rank) {
+    u32 r;
+    asm volatile("mapa.shared::cluster.u32 %0, %1, %2;\n" : "=r"(r) : "r"(addr), "r"(rank));
+    return r;
+}
+
+__device__ __forceinline__ float4 ld_cluster4(u32 addr) {
+    float4 v;
+    asm volatile("ld.shared::cluster.v4.f32 {%0,%1,%2,%3}, [%4];\n"
+                 : "=f"(v.x), "=f"(v.y), "=f"(v.z), "=f"(v.w)
+                 : "r"(addr) : "memory");
+    return v;
+}

@@ -1,0 +1,55 @@
+//! The tensor-core GEMM's A/B flags, shared by `reflex bench` and `reflex selftest`: each sets
+//! its `reflex_kernels` switch only when given, so the library's default stands otherwise.
+
+/// `--gemm-reduce`, `--gemm-glu`, `--gemm-ctas-per-sm`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct GemmArgs {
+    /// How the tensor-core GEMM sums its K splits (the expert's few rows split K): `kernel`, a
+    /// second reduce kernel over an f32 workspace, or `cluster`, the splits of one tile as a
+    /// thread-block cluster summing through distributed shared memory (sm_90), the same bits.
+    /// Default: the library's (`reflex_kernels::gemm_cluster_reduce`). An A/B knob.
+    #[arg(long, value_enum)]
+    pub gemm_reduce: Option<GemmReduce>,
+    /// The gated MLP's activation: `fused` into the packed gate/up GEMM's epilogue where its
+    /// plan allows (no split, or splits summed in a cluster), or a `separate` GLU kernel.
+    /// Default: the library's (`reflex_kernels::gemm_glu`). An A/B knob.
+    #[arg(long, value_enum)]
+    pub gemm_glu: Option<GemmGlu>,
+    /// CTAs per multiprocessor the tensor-core GEMM's split planner aims at (default 1): more
+    /// splits, more weight bytes in flight. An A/B knob.
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=8))]
+    pub gemm_ctas_per_sm: Option<u16>,
+}
+
+/// `--gemm-reduce`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum GemmReduce {
+    /// `reflex_gemm_reduce` after the GEMM.
+    Kernel,
+    /// A thread-block cluster per output tile.
+    Cluster,
+}
+
+/// `--gemm-glu`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum GemmGlu {
+    /// `act(gate)·up` in the GEMM's epilogue.
+    Fused,
+    /// The GEMM writes gate and up; a GLU kernel follows.
+    Separate,
+}
+
+impl GemmArgs {
+    /// Sets the switches that were given.
+    pub fn apply(&self) {
+        if let Some(r) = self.gemm_reduce {
+            reflex_kernels::set_gemm_cluster_reduce(r == GemmReduce::Cluster);
+        }
+        if let Some(g) = self.gemm_glu {
+            reflex_kernels::set_gemm_glu(g == GemmGlu::Fused);
+        }
+        if let Some(n) = self.gemm_ctas_per_sm {
+            reflex_kernels::set_gemm_ctas_per_sm(n.into());
+        }
+    }
+}
