@@ -6,17 +6,18 @@ break the split planner's assumption of ATTN_CTAS_PER_SM resident CTAs per multi
 
 NVRTC and ptxas come from NVIDIA's PyPI wheels (CUDA 12.9: the device runs CUDA 13.0's NVRTC,
 whose register counts matched 12.9's on the attention kernel, 219, on 2026-12-13), downloaded once
-into the cache directory. The texts come from `cargo run -p reflex-kernels --bin cuda-texts DIR`.
+into the cache directory. The texts come from `cuda-texts DIR` (reflex-kernels' bin).
 
     python3 bench/gpu/check_cuda.py [--texts DIR] [--cache DIR]
 
-Without --texts it runs cuda-texts itself (a debug CPU build of reflex-kernels, what `cargo test`
-builds too). Exit status: 0 all texts fit, 1 a text failed, 3 the wheels could not be fetched
+Without --texts it builds the workspace's bins (debug, CPU: the dependencies `cargo test --workspace`
+built) and runs cuda-texts. Exit status: 0 all texts fit, 1 a text failed, 3 the wheels could not be fetched
 (no check ran; .ci/run warns and goes on).
 """
 import argparse
 import ctypes
 import glob
+import json
 import os
 import re
 import subprocess
@@ -95,6 +96,17 @@ def ptxas_info(ptxas, ptx, tmp):
     return info
 
 
+def cuda_texts_bin():
+    """Builds the workspace's binaries (debug, CPU) and returns cuda-texts' path. The whole
+    workspace, not `-p reflex-kernels`: its features are then the ones `cargo test --workspace`
+    built the dependencies with, so nothing is rebuilt (one package alone re-resolved burn's
+    features and rebuilt it, about 6 minutes in CI)."""
+    subprocess.run(["cargo", "build", "-q", "--workspace", "--bins", "--locked"], check=True)
+    meta = subprocess.run(["cargo", "metadata", "-q", "--format-version", "1", "--no-deps"],
+                          check=True, capture_output=True, text=True)
+    return os.path.join(json.loads(meta.stdout)["target_directory"], "debug", "cuda-texts")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--texts", help="the directory cuda-texts wrote (default: run it)")
@@ -106,8 +118,7 @@ def main():
         texts = args.texts
         if texts is None:
             texts = os.path.join(tmp, "texts")
-            subprocess.run(["cargo", "run", "-q", "-p", "reflex-kernels", "--bin", "cuda-texts",
-                            "--", texts], check=True)
+            subprocess.run([cuda_texts_bin(), texts], check=True)
         failures = []
         print(f"| text | entry | registers | spill bytes | shared bytes |\n|---|---|---|---|---|")
         for path in sorted(glob.glob(os.path.join(texts, "*.cu"))):
