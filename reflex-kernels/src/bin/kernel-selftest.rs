@@ -1199,7 +1199,10 @@ fn main() {
     for dtype in dtypes {
         println!("== {} ==", shared::dtype_name(dtype));
         for (name, group) in groups {
-            if only.as_ref().is_some_and(|o| !o.split(',').any(|g| g == name)) {
+            if only
+                .as_ref()
+                .is_some_and(|o| !o.split(',').any(|g| g == name))
+            {
                 continue;
             }
             // A panicking group (a kernel that fails to compile or launch) is a failed check; the
