@@ -309,24 +309,7 @@ impl FusedOps for CubeBackend {
         w: FloatTensor<Self>,
         act: GluActivation,
     ) -> FloatTensor<Self> {
-        let x = row_major_16b(x);
-        let w = row_major_16b(w);
-        let (m, k, lda) = rows_of(&x);
-        let (_, n, ldb) = rows_of(&w);
-        let plan = gemm_plan([m, n, k], lda, ldb, false, x.dtype == DType::F16, &x.client)
-            .with_glu(act)
-            .expect("linear_glu: the caller checked that the plan takes the GLU");
-        let out = empty_like(&x, vec![m, plan.out_cols()], x.dtype);
-        gemm_tc::launch_tc_gemm(
-            &x.client.clone(),
-            &plan,
-            x.handle.clone(),
-            w.handle.clone(),
-            None,
-            out.handle.clone(),
-            None,
-        );
-        out
+        linear_with(x, w, None, false, Some(act))
     }
 
     fn attention(
@@ -552,6 +535,18 @@ fn layer_norm(
 /// cuBLASLt when `cublas` and it runs, else the tensor-core GEMM (the plan for the device, an
 /// f32 workspace when K is split, the launch).
 fn linear(x: CubeTensor, w: CubeTensor, bias: Option<CubeTensor>, cublas: bool) -> CubeTensor {
+    linear_with(x, w, bias, cublas, None)
+}
+
+/// [`linear`], or with `glu` the packed `[gate | up]` GEMM writing `act(gate)·up` (the
+/// tensor-core GEMM only; the caller checked that its plan takes the GLU).
+fn linear_with(
+    x: CubeTensor,
+    w: CubeTensor,
+    bias: Option<CubeTensor>,
+    cublas: bool,
+    glu: Option<GluActivation>,
+) -> CubeTensor {
     let x = row_major_16b(x);
     let w = row_major_16b(w);
     let bias = bias.map(into_contiguous);
@@ -559,10 +554,15 @@ fn linear(x: CubeTensor, w: CubeTensor, bias: Option<CubeTensor>, cublas: bool) 
     let (_, n, ldb) = rows_of(&w);
     let client = x.client.clone();
     let f16 = x.dtype == DType::F16;
-    let plan = gemm_plan([m, n, k], lda, ldb, bias.is_some(), f16, &client);
-    let out = empty_like(&x, vec![m, n], x.dtype);
+    let mut plan = gemm_plan([m, n, k], lda, ldb, bias.is_some(), f16, &client);
+    if let Some(act) = glu {
+        plan = plan
+            .with_glu(act)
+            .expect("linear_glu: the caller checked that the plan takes the GLU");
+    }
+    let out = empty_like(&x, vec![m, plan.out_cols()], x.dtype);
     let lt = LtProblem::row_major([m, n, k], lda, ldb, bias.is_some(), f16);
-    if cublas && crate::cublas::try_gemm(&x, &w, bias.as_ref(), &out, &lt) {
+    if cublas && glu.is_none() && crate::cublas::try_gemm(&x, &w, bias.as_ref(), &out, &lt) {
         return out;
     }
     let workspace = (plan.workspace_len() > 0).then(|| workspace(&x, plan.workspace_len()));
