@@ -10,7 +10,7 @@ into the cache directory. The texts come from `cuda-texts DIR` (reflex-kernels' 
 
     python3 bench/gpu/check_cuda.py [--texts DIR] [--cache DIR]
 
-Without --texts it builds the workspace's bins (debug, CPU: the dependencies `cargo test --workspace`
+Without --texts it builds the workspace's bins and tests (debug, CPU: what `cargo test --workspace`
 built) and runs cuda-texts. Exit status: 0 all texts fit, 1 a text failed, 3 the wheels could not be fetched
 (no check ran; .ci/run warns and goes on).
 """
@@ -98,10 +98,11 @@ def ptxas_info(ptxas, ptx, tmp):
 
 def cuda_texts_bin():
     """Builds the workspace's binaries (debug, CPU) and returns cuda-texts' path. The whole
-    workspace, not `-p reflex-kernels`: its features are then the ones `cargo test --workspace`
-    built the dependencies with, so nothing is rebuilt (one package alone re-resolved burn's
-    features and rebuilt it, about 6 minutes in CI)."""
-    subprocess.run(["cargo", "build", "-q", "--workspace", "--bins", "--locked"], check=True)
+    workspace with its tests, not `-p reflex-kernels` nor `--bins` alone: only then are the
+    features resolved as for `cargo test --workspace` (dev-dependencies add some), so the
+    dependencies that step built are reused (otherwise burn is rebuilt, about 6 minutes in CI)."""
+    subprocess.run(["cargo", "build", "-q", "--workspace", "--bins", "--tests", "--locked"],
+                   check=True)
     meta = subprocess.run(["cargo", "metadata", "-q", "--format-version", "1", "--no-deps"],
                           check=True, capture_output=True, text=True)
     return os.path.join(json.loads(meta.stdout)["target_directory"], "debug", "cuda-texts")
