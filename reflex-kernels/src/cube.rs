@@ -251,27 +251,18 @@ pub(crate) fn linear(
 }
 
 /// The tensor-core GEMM's plan for `[m, n, k]` (row-major operands, no bias) on `device` as
-/// [`crate::linear`] makes it: the device's multiprocessors times
-/// [`crate::gemm_ctas_per_sm`], splits summed in a cluster per [`crate::gemm_cluster_reduce`].
+/// [`crate::linear`] makes it ([`crate::switch::gemm_plan`]); `None` off cubecl or where the
+/// kernel cannot take it. The splits do not depend on the layout, bias or 16-bit type.
 pub(crate) fn gemm_plan(
     device: &Device,
     [m, n, k]: [usize; 3],
-    f16: Option<bool>,
 ) -> Option<crate::tc_plan::TcGemmPlan> {
     let sms = match device.as_dispatch() {
         DispatchDevice::Cube(d) => crate::kernels::precompiled::sms(&d.client()),
         #[allow(unreachable_patterns)]
         _ => return None,
     };
-    crate::tc_plan::TcGemmPlan::new(
-        [m, n, k],
-        k,
-        n,
-        false,
-        f16.unwrap_or(false),
-        sms * crate::switch::gemm_ctas_per_sm(),
-    )
-    .map(|p| p.with_cluster(crate::switch::gemm_cluster_reduce()))
+    crate::switch::gemm_plan([m, n, k], k, n, false, false, sms)
 }
 
 /// [`crate::gemm::linear_glu`]'s kernel: `x` `[M, K]`, `w` `[K, 2·H]` → `[M, H]`.

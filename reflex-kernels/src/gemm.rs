@@ -146,7 +146,7 @@ pub fn linear_glu<const R: usize>(
             && crate::switch::tensor_cores_enabled()
             && crate::switch::use_kernel(x)
             && tensor_core_fits(x, &w, None)
-            && crate::cube::gemm_plan(&x.device(), [rows, n, k], None)
+            && crate::cube::gemm_plan(&x.device(), [rows, n, k])
                 .and_then(|p| p.with_glu(act))
                 .is_some()
         {

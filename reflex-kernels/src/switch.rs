@@ -173,6 +173,22 @@ pub fn gemm_ctas_per_sm() -> usize {
     GEMM_CTAS_PER_SM.load(Ordering::Relaxed)
 }
 
+/// The tensor-core GEMM's plan as the GEMM switches set it: splits for `sms` multiprocessors
+/// times [`gemm_ctas_per_sm`], summed in a cluster per [`gemm_cluster_reduce`]. `None` where
+/// the kernel cannot take the problem ([`TcGemmPlan::new`](crate::tc_plan::TcGemmPlan::new)).
+#[cfg(feature = "cuda")]
+pub(crate) fn gemm_plan(
+    mnk: [usize; 3],
+    lda: usize,
+    ldb: usize,
+    has_bias: bool,
+    f16: bool,
+    sms: usize,
+) -> Option<crate::tc_plan::TcGemmPlan> {
+    crate::tc_plan::TcGemmPlan::new(mnk, lda, ldb, has_bias, f16, sms * gemm_ctas_per_sm())
+        .map(|p| p.with_cluster(gemm_cluster_reduce()))
+}
+
 /// Self-test aid: while on, every output a kernel allocates is filled with NaN before the
 /// kernel runs (one extra fill per output), so an element the kernel does not write fails the
 /// comparison. Off by default; the merge gather writes into the caller's buffer, which the

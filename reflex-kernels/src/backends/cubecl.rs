@@ -24,7 +24,7 @@ use crate::kernels::{
     attention_tc, elementwise, gemm_tc, gemv, merge, pick_vector, poison, precompiled,
 };
 use crate::ops::FusedOps;
-use crate::tc_plan::{TcAttentionPlan, TcGemmPlan};
+use crate::tc_plan::TcAttentionPlan;
 
 /// Storage type of a tensor's dtype.
 fn elem(t: &CubeTensor) -> ElemType {
@@ -554,7 +554,9 @@ fn linear_with(
     let (_, n, ldb) = rows_of(&w);
     let client = x.client.clone();
     let f16 = x.dtype == DType::F16;
-    let mut plan = gemm_plan([m, n, k], lda, ldb, bias.is_some(), f16, &client);
+    let sms = precompiled::sms(&client);
+    let mut plan = crate::switch::gemm_plan([m, n, k], lda, ldb, bias.is_some(), f16, sms)
+        .expect("linear: K and N are multiples of 8 and the layouts were made to fit");
     if let Some(act) = glu {
         plan = plan
             .with_glu(act)
@@ -576,22 +578,6 @@ fn linear_with(
         workspace.map(|ws| ws.handle),
     );
     out
-}
-
-/// The tensor-core GEMM's plan as the switches set it: splits for the device's multiprocessors
-/// times [`crate::gemm_ctas_per_sm`], summed in a cluster per [`crate::gemm_cluster_reduce`].
-fn gemm_plan(
-    mnk: [usize; 3],
-    lda: usize,
-    ldb: usize,
-    has_bias: bool,
-    f16: bool,
-    client: &cubecl::prelude::Client,
-) -> TcGemmPlan {
-    let slots = precompiled::sms(client) * crate::switch::gemm_ctas_per_sm();
-    TcGemmPlan::new(mnk, lda, ldb, has_bias, f16, slots)
-        .expect("linear: K and N are multiples of 8 and the layouts were made to fit")
-        .with_cluster(crate::switch::gemm_cluster_reduce())
 }
 
 fn modulation(cond: CubeTensor, weight: CubeTensor, bias: Option<CubeTensor>) -> CubeTensor {

@@ -81,6 +81,27 @@ __device__ __forceinline__ float glu_value(float g, float u) {
     return round16(a) * u;
 }
 
+// The four f32 sums at this CTA's shared address `addr` over the cluster's splits, in split
+// order, plus `bias[bcol..bcol + 4]` (HAS_BIAS): one quad as `reflex_gemm_reduce` sums it.
+__device__ __forceinline__ float4 cluster_sum4(u32 addr, const u16* __restrict__ bias, u32 bcol) {
+    float4 s = ld_cluster4(cluster_map(addr, 0));
+#pragma unroll
+    for (u32 p = 1; p < SPLITS; ++p) {
+        const float4 v = ld_cluster4(cluster_map(addr, p));
+        s.x += v.x;
+        s.y += v.y;
+        s.z += v.z;
+        s.w += v.w;
+    }
+#if HAS_BIAS
+    s.x += to_f32(bias[bcol]);
+    s.y += to_f32(bias[bcol + 1]);
+    s.z += to_f32(bias[bcol + 2]);
+    s.w += to_f32(bias[bcol + 3]);
+#endif
+    return s;
+}
+
 #if CLUSTER
 #define CLUSTER_ATTR __cluster_dims__(1, 1, SPLITS)
 #else
@@ -219,37 +240,10 @@ extern "C" __global__ void CLUSTER_ATTR __launch_bounds__(THREADS, 1)
         if (row >= M || col >= OUT_N) continue;
         // GLU: the gate quad's smem column and the up quad's, WN/2 to the right.
         const u32 sc = GLU ? (c / (WN / 2)) * WN + c % (WN / 2) : c;
-        float4 s0 = ld_cluster4(cluster_map(base + (r * CLD + sc) * 4, 0));
-#pragma unroll
-        for (u32 p = 1; p < SPLITS; ++p) {
-            const float4 v = ld_cluster4(cluster_map(base + (r * CLD + sc) * 4, p));
-            s0.x += v.x;
-            s0.y += v.y;
-            s0.z += v.z;
-            s0.w += v.w;
-        }
-#if HAS_BIAS
-        s0.x += to_f32(bias[col]);
-        s0.y += to_f32(bias[col + 1]);
-        s0.z += to_f32(bias[col + 2]);
-        s0.w += to_f32(bias[col + 3]);
-#endif
+        const u32 at = base + (r * CLD + sc) * 4;
+        float4 s0 = cluster_sum4(at, bias, col);
 #if GLU
-        float4 s1 = ld_cluster4(cluster_map(base + (r * CLD + sc + WN / 2) * 4, 0));
-#pragma unroll
-        for (u32 p = 1; p < SPLITS; ++p) {
-            const float4 v = ld_cluster4(cluster_map(base + (r * CLD + sc + WN / 2) * 4, p));
-            s1.x += v.x;
-            s1.y += v.y;
-            s1.z += v.z;
-            s1.w += v.w;
-        }
-#if HAS_BIAS
-        s1.x += to_f32(bias[GLU_H + col]);
-        s1.y += to_f32(bias[GLU_H + col + 1]);
-        s1.z += to_f32(bias[GLU_H + col + 2]);
-        s1.w += to_f32(bias[GLU_H + col + 3]);
-#endif
+        const float4 s1 = cluster_sum4(at + (WN / 2) * 4, bias, GLU_H + col);
         s0.x = glu_value(round16(s0.x), round16(s1.x));
         s0.y = glu_value(round16(s0.y), round16(s1.y));
         s0.z = glu_value(round16(s0.z), round16(s1.z));
