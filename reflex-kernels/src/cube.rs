@@ -224,6 +224,32 @@ pub(crate) fn merge_gather(
     (Tensor::from_dispatch(k), Tensor::from_dispatch(v))
 }
 
+pub(crate) fn merge_gather_query(
+    merged_k: Tensor<3>,
+    merged_v: Tensor<3>,
+    ring_k: &Tensor<3>,
+    ring_v: &Tensor<3>,
+    q: Tensor<3>,
+    plan: &GatherPlan,
+) -> (Tensor<3>, Tensor<3>, Tensor<3>) {
+    let (k, v, q) = <Dispatch as FusedOps>::merge_gather_query(
+        merged_k.into_dispatch(),
+        merged_v.into_dispatch(),
+        ring_k.clone().into_dispatch(),
+        ring_v.clone().into_dispatch(),
+        q.into_dispatch(),
+        plan.row_tensor().clone().into_dispatch(),
+        plan.cos().clone().into_dispatch(),
+        plan.sin().clone().into_dispatch(),
+        plan.dst_start(),
+    );
+    (
+        Tensor::from_dispatch(k),
+        Tensor::from_dispatch(v),
+        Tensor::from_dispatch(q),
+    )
+}
+
 pub(crate) fn matmul(x: Tensor<2>, w: Tensor<2>, tuned: bool) -> Tensor<2> {
     let y = <Dispatch as FusedOps>::matmul(x.into_dispatch(), w.into_dispatch(), tuned);
     Tensor::from_dispatch(y)

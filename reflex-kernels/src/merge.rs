@@ -135,13 +135,86 @@ pub fn merge_gather(
     ring_v: &Tensor<3>,
     plan: &GatherPlan,
 ) -> Result<(Tensor<3>, Tensor<3>), KernelError> {
+    check_gather(&merged_k, &merged_v, ring_k, ring_v, plan)?;
+    if plan.is_empty() {
+        return Ok((merged_k, merged_v));
+    }
+    #[cfg(feature = "cuda")]
+    if crate::switch::use_kernel(&merged_k) {
+        return Ok(crate::cube::merge_gather(
+            merged_k, merged_v, ring_k, ring_v, plan,
+        ));
+    }
+    Ok(reference::merge_gather(
+        merged_k, merged_v, ring_k, ring_v, plan,
+    ))
+}
+
+/// [`merge_gather`] plus RoPE of the same rows' queries: `q`'s row `r` is rotated at the plan
+/// row's `cos[r]`, `sin[r]` (the denoising loop's `D` write, whose plan rows are the step's
+/// suffix rows) → (merged K, merged V, rotated `q`, contiguous).
+///
+/// CUDA: one kernel for the write and both rotations (the loop's RoPE of Q is then no launch of
+/// its own). Elsewhere: [`reference::merge_gather`] then [`reference::rotate_half`], bitwise
+/// [`merge_gather`] then [`crate::rope`].
+///
+/// # Shapes
+/// - as [`merge_gather`]; `q`: `[rows, H, hd]` (views allowed), same dtype → `[rows, H, hd]`
+///
+/// # Errors
+/// [`merge_gather`]'s, and `q` not `[rows, H, hd]` in the merged buffers' dtype and device.
+pub fn merge_gather_query(
+    merged_k: Tensor<3>,
+    merged_v: Tensor<3>,
+    ring_k: &Tensor<3>,
+    ring_v: &Tensor<3>,
+    q: Tensor<3>,
+    plan: &GatherPlan,
+) -> Result<(Tensor<3>, Tensor<3>, Tensor<3>), KernelError> {
+    check_gather(&merged_k, &merged_v, ring_k, ring_v, plan)?;
+    check_float("q", &q)?;
+    check_device("q", &q, &merged_k.device())?;
+    let [qr, qh, qd] = q.dims();
+    let hd = merged_k.dims()[2];
+    if qr != plan.len() || qd != hd {
+        return Err(KernelError::Shape {
+            what: "q",
+            expected: vec![plan.len(), qh, hd],
+            got: q.dims().to_vec(),
+        });
+    }
+    if q.dtype() != merged_k.dtype() {
+        return Err(KernelError::DType {
+            what: "q",
+            expected: merged_k.dtype(),
+            got: q.dtype(),
+        });
+    }
+    #[cfg(feature = "cuda")]
+    if !plan.is_empty() && crate::switch::use_kernel(&merged_k) {
+        return Ok(crate::cube::merge_gather_query(
+            merged_k, merged_v, ring_k, ring_v, q, plan,
+        ));
+    }
+    let (k, v) = reference::merge_gather(merged_k, merged_v, ring_k, ring_v, plan);
+    Ok((k, v, reference::rotate_half(q, plan.cos(), plan.sin())))
+}
+
+/// What both gathers check before any work.
+fn check_gather(
+    merged_k: &Tensor<3>,
+    merged_v: &Tensor<3>,
+    ring_k: &Tensor<3>,
+    ring_v: &Tensor<3>,
+    plan: &GatherPlan,
+) -> Result<(), KernelError> {
     let device = merged_k.device();
     let [m, kvh, hd] = merged_k.dims();
     let [r, _, _] = ring_k.dims();
     let dtype = merged_k.dtype();
     for (what, t, rows) in [
-        ("merged_k", &merged_k, m),
-        ("merged_v", &merged_v, m),
+        ("merged_k", merged_k, m),
+        ("merged_v", merged_v, m),
         ("ring_k", ring_k, r),
         ("ring_v", ring_v, r),
     ] {
@@ -174,18 +247,7 @@ pub fn merge_gather(
             "plan writes beyond the merged buffer",
         ));
     }
-    if plan.is_empty() {
-        return Ok((merged_k, merged_v));
-    }
-    #[cfg(feature = "cuda")]
-    if crate::switch::use_kernel(&merged_k) {
-        return Ok(crate::cube::merge_gather(
-            merged_k, merged_v, ring_k, ring_v, plan,
-        ));
-    }
-    Ok(reference::merge_gather(
-        merged_k, merged_v, ring_k, ring_v, plan,
-    ))
+    Ok(())
 }
 
 #[cfg(test)]
@@ -270,6 +332,60 @@ mod tests {
             assert!(rel < 2e-6, "rel {rel}");
             assert_eq!(bits(gk.narrow(0, 0, 3)), bits(merged_k.narrow(0, 0, 3)));
             assert_eq!(bits(gv.narrow(0, 15, 1)), bits(merged_v.narrow(0, 15, 1)));
+        }
+    }
+
+    #[test]
+    fn gather_with_queries_is_bitwise_the_gather_then_rope() {
+        let (rows, merged_rows, qh) = (5, 9, 3);
+        let table = reflex_cache::RopeTable::new(HD, 10000.0, 64);
+        let mut rng = Rng::new(8);
+        for device in devices() {
+            let (ring_k, ring_v) = (buf(rows, &mut rng, &device), buf(rows, &mut rng, &device));
+            let (mk, mv) = (
+                buf(merged_rows, &mut rng, &device),
+                buf(merged_rows, &mut rng, &device),
+            );
+            // The queries as a strided view: heads 1..=qh of a packed [rows, qh + 2, HD].
+            let packed = Tensor::<3>::from_data(
+                TensorData::new(rng.normals(rows * (qh + 2) * HD, 1.0), [rows, qh + 2, HD]),
+                &device,
+            );
+            let q = packed.narrow(1, 1, qh);
+            let positions: Vec<usize> = (4..4 + rows).collect();
+            let (cos, sin) = table.cos_sin(&positions, &device);
+            let plan = GatherPlan::new((0..rows).collect(), 4, cos.clone(), sin.clone()).unwrap();
+            let (gk, gv, gq) =
+                merge_gather_query(mk.clone(), mv.clone(), &ring_k, &ring_v, q.clone(), &plan)
+                    .unwrap();
+            let (wk, wv) = merge_gather(mk.clone(), mv.clone(), &ring_k, &ring_v, &plan).unwrap();
+            assert_eq!(bits(gk), bits(wk));
+            assert_eq!(bits(gv), bits(wv));
+            assert_eq!(gq.dims(), [rows, qh, HD]);
+            assert_eq!(
+                bits(gq.clone()),
+                bits(crate::rope(q.clone(), &cos, &sin).unwrap())
+            );
+            let (c64, s64) = oracle::rope_table(&positions, HD, 10000.0);
+            let want = oracle::rope(&host(q.clone()), &c64, &s64, rows, qh, HD);
+            let (rel, _) = oracle::errors(&host(gq), &want);
+            assert!(rel < 2e-6, "rel {rel}");
+            // Queries of other rows, widths or dtypes: typed errors, before any work.
+            let short = q.clone().narrow(0, 0, rows - 1);
+            assert!(matches!(
+                merge_gather_query(mk.clone(), mv.clone(), &ring_k, &ring_v, short, &plan),
+                Err(KernelError::Shape { what: "q", .. })
+            ));
+            let half = q.clone().narrow(2, 0, HD / 2);
+            assert!(matches!(
+                merge_gather_query(mk.clone(), mv.clone(), &ring_k, &ring_v, half, &plan),
+                Err(KernelError::Shape { what: "q", .. })
+            ));
+            let wide = q.cast(burn::tensor::DType::F64);
+            assert!(matches!(
+                merge_gather_query(mk, mv, &ring_k, &ring_v, wide, &plan),
+                Err(KernelError::DType { what: "q", .. })
+            ));
         }
     }
 

@@ -124,6 +124,21 @@ pub trait FusedOps: Backend {
         dst_start: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>);
 
+    /// [`FusedOps::merge_gather`] plus RoPE of the same rows' queries `q` `[R, H, hd]` (row `r`
+    /// at `cos[r]`, `sin[r]`), in one launch → (merged K, merged V, rotated `q`).
+    #[allow(clippy::too_many_arguments)]
+    fn merge_gather_query(
+        merged_k: FloatTensor<Self>,
+        merged_v: FloatTensor<Self>,
+        ring_k: FloatTensor<Self>,
+        ring_v: FloatTensor<Self>,
+        q: FloatTensor<Self>,
+        rows: IntTensor<Self>,
+        cos: FloatTensor<Self>,
+        sin: FloatTensor<Self>,
+        dst_start: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
     /// GEMM `x·w`: `x` `[M, K]`, `w` `[K, N]` → `[M, N]`, burn-cubecl's matmul, autotuned
     /// (`tuned`) or with cubek's default strategy.
     fn matmul(x: FloatTensor<Self>, w: FloatTensor<Self>, tuned: bool) -> FloatTensor<Self>;

@@ -427,51 +427,103 @@ impl FusedOps for CubeBackend {
         sin: FloatTensor<Self>,
         dst_start: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        // Written in place: a shared or strided buffer is first copied into one of its own.
-        let own = |t: CubeTensor| {
-            if t.can_mut() && t.is_contiguous() && offset_elems(&t) == 0 {
-                t
-            } else {
-                let c = into_contiguous(t);
-                if c.can_mut() { c } else { c.copy() }
-            }
-        };
-        let merged_k = own(merged_k);
-        let merged_v = own(merged_v);
-        // The source rows are read where they are (the loop's K/V are views of the packed
-        // QKV output): only the head dim must be unit-strided.
-        let ring_k = inner_unit(ring_k);
-        let ring_v = inner_unit(ring_v);
-        let rows = into_contiguous(rows);
-        let cos = into_contiguous(cos);
-        let sin = into_contiguous(sin);
-        let d = merged_k.meta.shape();
-        let (heads, hd) = (d[1], d[2]);
-        let plan_rows = rows.meta.shape()[0];
-        let half = hd / 2;
-        // Unit axes carry stale strides: any value that divides cleanly.
-        let row_head = |t: &CubeTensor| {
-            let (d, s) = (t.meta.shape(), t.meta.strides());
-            [0, 1].map(|i| if d[i] == 1 { 0 } else { s[i] })
-        };
-        let (ks, vs) = (row_head(&ring_k), row_head(&ring_v));
-        let vector = pick_vector(
-            merged_k.dtype.size().max(4),
-            &[
-                half,
-                offset_elems(&ring_k),
-                offset_elems(&ring_v),
-                offset_elems(&cos),
-                offset_elems(&sin),
-                ks[0],
-                ks[1],
-                vs[0],
-                vs[1],
-            ],
+        let (k, v, _) = merge_rows(
+            [merged_k, merged_v],
+            [ring_k, ring_v],
+            None,
+            rows,
+            [cos, sin],
+            dst_start,
         );
-        let tys = [elem(&merged_k), elem(&rows)];
+        (k, v)
+    }
+
+    fn merge_gather_query(
+        merged_k: FloatTensor<Self>,
+        merged_v: FloatTensor<Self>,
+        ring_k: FloatTensor<Self>,
+        ring_v: FloatTensor<Self>,
+        q: FloatTensor<Self>,
+        rows: IntTensor<Self>,
+        cos: FloatTensor<Self>,
+        sin: FloatTensor<Self>,
+        dst_start: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (k, v, q) = merge_rows(
+            [merged_k, merged_v],
+            [ring_k, ring_v],
+            Some(q),
+            rows,
+            [cos, sin],
+            dst_start,
+        );
+        (k, v, q.expect("a query was given"))
+    }
+}
+
+/// The merge gather's launch, with the rows' queries rotated in the same launch when `q` is
+/// given (`[rows, H, hd]`, read in place when its head dim is unit-strided).
+fn merge_rows(
+    [merged_k, merged_v]: [CubeTensor; 2],
+    [ring_k, ring_v]: [CubeTensor; 2],
+    q: Option<CubeTensor>,
+    rows: CubeTensor,
+    [cos, sin]: [CubeTensor; 2],
+    dst_start: usize,
+) -> (CubeTensor, CubeTensor, Option<CubeTensor>) {
+    // Written in place: a shared or strided buffer is first copied into one of its own.
+    let own = |t: CubeTensor| {
+        if t.can_mut() && t.is_contiguous() && offset_elems(&t) == 0 {
+            t
+        } else {
+            let c = into_contiguous(t);
+            if c.can_mut() { c } else { c.copy() }
+        }
+    };
+    let merged_k = own(merged_k);
+    let merged_v = own(merged_v);
+    // The source rows are read where they are (the loop's Q/K/V are views of the packed QKV
+    // output): only the head dim must be unit-strided.
+    let ring_k = inner_unit(ring_k);
+    let ring_v = inner_unit(ring_v);
+    let q = q.map(inner_unit);
+    let rows = into_contiguous(rows);
+    let cos = into_contiguous(cos);
+    let sin = into_contiguous(sin);
+    let d = merged_k.meta.shape();
+    let (heads, hd) = (d[1], d[2]);
+    let plan_rows = rows.meta.shape()[0];
+    let half = hd / 2;
+    // Unit axes carry stale strides: any value that divides cleanly.
+    let row_head = |t: &CubeTensor| {
+        let (d, s) = (t.meta.shape(), t.meta.strides());
+        [0, 1].map(|i| if d[i] == 1 { 0 } else { s[i] })
+    };
+    let (ks, vs) = (row_head(&ring_k), row_head(&ring_v));
+    let qs = q.as_ref().map_or([0, 0], row_head);
+    let q_offset = q.as_ref().map_or(0, offset_elems);
+    let vector = pick_vector(
+        merged_k.dtype.size().max(4),
+        &[
+            half,
+            offset_elems(&ring_k),
+            offset_elems(&ring_v),
+            offset_elems(&cos),
+            offset_elems(&sin),
+            ks[0],
+            ks[1],
+            vs[0],
+            vs[1],
+            qs[0],
+            qs[1],
+            q_offset,
+        ],
+    );
+    let tys = [elem(&merged_k), elem(&rows)];
+    let client = merged_k.client.clone();
+    let Some(q) = q else {
         merge::launch_merge(
-            &merged_k.client.clone(),
+            &client,
             merged_k.clone().binding(),
             merged_v.clone().binding(),
             ring_k.binding(),
@@ -484,8 +536,27 @@ impl FusedOps for CubeBackend {
             vector,
             tys,
         );
-        (merged_k, merged_v)
-    }
+        return (merged_k, merged_v, None);
+    };
+    let q_heads = q.meta.shape()[1];
+    let q_out = empty_like(&q, vec![plan_rows, q_heads, hd], q.dtype);
+    merge::launch_merge_query(
+        &client,
+        [
+            merged_k.clone().binding(),
+            merged_v.clone().binding(),
+            q_out.clone().binding(),
+        ],
+        [ring_k.binding(), ring_v.binding(), q.binding()],
+        rows.binding(),
+        cos.binding(),
+        sin.binding(),
+        [plan_rows, heads, q_heads, half, dst_start],
+        [ks, vs, qs],
+        vector,
+        tys,
+    );
+    (merged_k, merged_v, Some(q_out))
 }
 
 /// The kernels' comptime code of an activation.

@@ -605,8 +605,8 @@ impl Suite {
             let row = kvh * hd;
             let (ring_k, rk) = normal(&mut self.rng, [ring_rows, kvh, hd], 1.0, &dev, dtype);
             let (ring_v, rv) = normal(&mut self.rng, [ring_rows, kvh, hd], 1.0, &dev, dtype);
-            let (ring_k, ring_v) = if packed {
-                // [rows, 8·hd | K | V], viewed back as K and V (no copies).
+            let (ring_k, ring_v, q) = if packed {
+                // [rows, 8·hd | K | V], viewed back as Q, K and V (no copies).
                 let (q, _) = normal(&mut self.rng, [ring_rows, 8 * hd], 1.0, &dev, dtype);
                 let all = Tensor::cat(
                     vec![
@@ -616,10 +616,16 @@ impl Suite {
                     ],
                     1,
                 );
-                let view = |at: usize| all.clone().narrow(1, at, row).reshape([ring_rows, kvh, hd]);
-                (view(8 * hd), view(8 * hd + row))
+                let view = |at: usize, w: usize, h: usize| {
+                    all.clone().narrow(1, at, w).reshape([ring_rows, h, hd])
+                };
+                (
+                    view(8 * hd, row, kvh),
+                    view(8 * hd + row, row, kvh),
+                    Some(view(0, 8 * hd, 8)),
+                )
             } else {
-                (ring_k, ring_v)
+                (ring_k, ring_v, None)
             };
             let src: Vec<usize> = slots.iter().flat_map(|s| s * f..(s + 1) * f).collect();
             // Poison the plan's rows of the merged buffer; the others must stay as they were.
@@ -637,8 +643,35 @@ impl Suite {
             let positions: Vec<usize> = (dst..dst + src.len()).collect();
             let (cos, sin, c64, s64) = self.cos_sin(&positions, hd);
             let plan = GatherPlan::new(src.clone(), dst, cos.clone(), sin.clone()).unwrap();
+            let copies = (mk.clone().add_scalar(0.0), mv.clone().add_scalar(0.0));
             let (gk, gv) = reflex_kernels::merge_gather(mk, mv, &ring_k, &ring_v, &plan).unwrap();
             let (gk, gv) = (host(gk), host(gv));
+            let span = dst * row..(dst + src.len()) * row;
+            if let Some(q) = q {
+                // The loop's write with its queries rotated in the same launch: the bits of the
+                // gather and of the RoPE kernel.
+                let (mk, mv) = copies;
+                let (qk, qv, qq) =
+                    reflex_kernels::merge_gather_query(mk, mv, &ring_k, &ring_v, q.clone(), &plan)
+                        .unwrap();
+                let roped = host(reflex_kernels::rope(q, &cos, &sin).unwrap());
+                let case = format!("{} rows, 8 heads + kv {kvh}×{hd}, bits", src.len());
+                for (what, got, want) in [
+                    ("merge_query.q", host(qq), roped),
+                    ("merge_query.k", host(qk), gk.clone()),
+                    ("merge_query.v", host(qv), gv.clone()),
+                ] {
+                    self.record_tol(
+                        what,
+                        case.clone(),
+                        dtype,
+                        &got,
+                        &want,
+                        &want,
+                        f64::MIN_POSITIVE,
+                    );
+                }
+            }
             let f32_init = || {
                 Tensor::<3>::from_data(TensorData::new(init.clone(), [merged_rows, kvh, hd]), &dev)
             };
@@ -657,7 +690,6 @@ impl Suite {
             };
             let want_k = oracle::rope(&gathered(&rk), &c64, &s64, src.len(), kvh, hd);
             let want_v = gathered(&rv);
-            let span = dst * row..(dst + src.len()) * row;
             let case = format!("{n}×{f} rows, kv {kvh}×{hd}, slots {slots:?}, packed {packed}");
             self.record(
                 "merge_gather.k",

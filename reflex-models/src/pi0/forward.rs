@@ -506,8 +506,7 @@ impl PiModel {
                 Some((h, gate)) => layer.project(h, gate),
                 None => layer.pre_attention_modulated(&x, cond.as_ref(), m(2 * l))?,
             };
-            let q = rope(p.q, cos, sin)?;
-            let a = attend.attend_unrotated(l, q, p.k, p.v, cos, sin)?;
+            let a = attend.attend_unrotated(l, p.q, p.k, p.v, cos, sin)?;
             let next = layers
                 .get(l + 1)
                 .map_or(&expert.norm, |n| &n.input_layernorm);
@@ -564,9 +563,10 @@ pub trait SuffixAttention {
         v: Tensor<3>,
     ) -> Result<Tensor<3>>;
 
-    /// [`SuffixAttention::attend`] with keys not yet rotated (`cos`/`sin` `[S, hd/2]` f32 at the
-    /// suffix positions): rotates them, then attends. An implementation that stores the keys
-    /// may rotate them in the same copy instead (the streaming cache on CUDA).
+    /// [`SuffixAttention::attend`] with queries and keys not yet rotated (`cos`/`sin`
+    /// `[S, hd/2]` f32 at the suffix positions): rotates them, then attends. An implementation
+    /// that stores the keys may rotate both in the same launch as the copy instead (the
+    /// streaming cache on CUDA).
     fn attend_unrotated(
         &mut self,
         layer: usize,
@@ -576,6 +576,7 @@ pub trait SuffixAttention {
         cos: &Tensor<2>,
         sin: &Tensor<2>,
     ) -> Result<Tensor<3>> {
+        let q = rope(q, cos, sin)?;
         let k = rope(k, cos, sin)?;
         self.attend(layer, q, k, v)
     }

@@ -247,9 +247,8 @@ impl SmolVlaModel {
             let a = match kind {
                 ExpertLayerKind::SelfAttn => {
                     let p = layer.pre_attention(&x, None)?;
-                    let q = rope(p.q, cos, sin)?;
-                    let k = rope(p.k, cos, sin)?;
-                    attend.attend(l, q, k, p.v)?
+                    // Rotated by the attention: in the streaming cache's `D` write on CUDA.
+                    attend.attend_unrotated(l, p.q, p.k, p.v, cos, sin)?
                 }
                 ExpertLayerKind::CrossAttn => {
                     let kv = cross.layers[l].as_ref().ok_or_else(|| {

@@ -1,10 +1,12 @@
 //! The merge's window gather through reflex-kernels: one fused kernel per layer on CUDA (keys
-//! rotated inside the copy), plugged into [`KvCache::merge_with`](reflex_cache::KvCache::merge_with)
+//! rotated inside the copy; in the denoising loop's `D` writes, the queries too), plugged into [`KvCache::merge_with`](reflex_cache::KvCache::merge_with)
 //! (reflex-cache cannot depend on reflex-kernels).
+
+use std::cell::Cell;
 
 use burn::prelude::*;
 use reflex_cache::{DynamicRowsPlan, GatherError, KvCache, MergedContext, WindowGather};
-use reflex_kernels::{GatherPlan, is_kernel_device, merge_gather};
+use reflex_kernels::{GatherPlan, KernelError, is_kernel_device, merge_gather, merge_gather_query};
 
 /// [`WindowGather`] by [`merge_gather`].
 pub(super) struct KernelGather;
@@ -62,16 +64,68 @@ pub(super) fn dynamic_plan(
         .ok()
 }
 
-/// One layer's fused `D` write by [`dynamic_plan`]'s plan: `k` (not rotated) and `v`
-/// `[rows, kv_heads, head_dim]`, views allowed.
-pub(super) fn write_dynamic(
+/// [`KernelGather`] for one layer's `D` write that also rotates the step's queries in the same
+/// launch ([`merge_gather_query`]). The cache's gather interface carries K and V only, so the
+/// queries go in and come out beside it.
+struct QueryGather {
+    q: Cell<Option<Tensor<3>>>,
+}
+
+impl WindowGather for QueryGather {
+    type Plan = GatherPlan;
+
+    fn plan(
+        &self,
+        src_rows: Vec<usize>,
+        dst_start: usize,
+        cos: Tensor<2>,
+        sin: Tensor<2>,
+    ) -> Result<GatherPlan, GatherError> {
+        KernelGather.plan(src_rows, dst_start, cos, sin)
+    }
+
+    fn gather(
+        &self,
+        plan: &GatherPlan,
+        merged_k: Tensor<3>,
+        merged_v: Tensor<3>,
+        ring_k: &Tensor<3>,
+        ring_v: &Tensor<3>,
+    ) -> Result<(Tensor<3>, Tensor<3>), GatherError> {
+        let q = self.q.take().ok_or_else(taken)?;
+        let (k, v, q) = merge_gather_query(merged_k, merged_v, ring_k, ring_v, q, plan)
+            .map_err(GatherError::new)?;
+        self.q.set(Some(q));
+        Ok((k, v))
+    }
+}
+
+/// The error of a second gather through one [`QueryGather`] (the cache gathers once per write).
+fn taken() -> GatherError {
+    GatherError::new(KernelError::Argument(
+        "the queries were taken by an earlier gather",
+    ))
+}
+
+/// One layer's fused `D` write by [`dynamic_plan`]'s plan, with the step's queries rotated in
+/// the same launch: `q` `[rows, heads, head_dim]`, `k` `[rows, kv_heads, head_dim]` (neither
+/// rotated) and `v`, views allowed → the rotated queries, contiguous.
+pub(super) fn write_dynamic_query(
     cache: &mut KvCache,
     plan: &DynamicRowsPlan<GatherPlan>,
     layer: usize,
+    q: Tensor<3>,
     k: Tensor<3>,
     v: Tensor<3>,
-) -> Result<(), reflex_cache::CacheError> {
-    cache.write_dynamic_rows_with(&KernelGather, plan, layer, k, v)
+) -> Result<Tensor<3>, reflex_cache::CacheError> {
+    let gather = QueryGather {
+        q: Cell::new(Some(q)),
+    };
+    cache.write_dynamic_rows_with(&gather, plan, layer, k, v)?;
+    gather
+        .q
+        .take()
+        .ok_or_else(|| reflex_cache::CacheError::Gather(taken()))
 }
 
 #[cfg(test)]
@@ -137,5 +191,114 @@ mod tests {
             a.split();
             b.split();
         }
+    }
+
+    /// The loop's `D` write with the queries: on the CPU, bitwise the cache's rotate-and-write
+    /// of the keys and RoPE of the queries op by op; a stale plan is refused.
+    #[test]
+    fn dynamic_write_with_queries_is_bitwise_rope_then_write() {
+        let device = Device::flex();
+        let (l, f, n, s, layers, kvh, hd, heads) = (2, 3, 2, 4, 2, 1, 8, 3);
+        let layout = CacheLayout::new(
+            Regions {
+                prefix_len: l,
+                frame_len: f,
+                max_frames: n,
+                dynamic_len: s,
+            },
+            KvShape {
+                layers,
+                kv_heads: kvh,
+                head_dim: hd,
+            },
+        )
+        .unwrap();
+        let t = |shape: [usize; 3], seed: u64| {
+            let v = crate::noise::gaussian(seed, shape.iter().product());
+            Tensor::<3>::from_data(burn::tensor::TensorData::new(v, shape), &device)
+        };
+        let per_layer = |r: usize, seed: u64| -> Vec<Tensor<3>> {
+            (0..layers)
+                .map(|i| t([r, kvh, hd], seed * 10 + i as u64))
+                .collect()
+        };
+        let mut a = KvCache::new(layout, 10000.0, DType::F32, &device).unwrap();
+        let mut b = KvCache::new(layout, 10000.0, DType::F32, &device).unwrap();
+        for c in [&mut a, &mut b] {
+            c.set_prefix(&per_layer(l, 1), &per_layer(l, 2), &[true, true])
+                .unwrap();
+            c.push_frame(&per_layer(f, 3), &per_layer(f, 4), &[true; 3])
+                .unwrap();
+        }
+        let merged = a.merge().unwrap();
+        assert_eq!(merged, b.merge().unwrap());
+        // Rows 1.. of D (SmolVLA's action rows; Pi0 writes from row 0).
+        let (start, rows) = (1, s - 1);
+        let positions = &merged.dynamic_positions()[start..start + rows];
+        let (cos, sin) = a.rope().cos_sin(positions, &device);
+        let plan = dynamic_plan_for(&b, start, &cos, &sin);
+        for layer in 0..layers {
+            // Q, K, V as views of one packed projection, as the loop has them.
+            let packed = t([rows, heads + 2 * kvh, hd], 50 + layer as u64);
+            let q = packed.clone().narrow(1, 0, heads);
+            let k = packed.clone().narrow(1, heads, kvh);
+            let v = packed.narrow(1, heads + kvh, kvh);
+            let want_q = reflex_kernels::rope(q.clone(), &cos, &sin).unwrap();
+            let k_rot = reflex_kernels::rope(k.clone(), &cos, &sin).unwrap();
+            a.write_dynamic_rows(layer, start, k_rot, v.clone())
+                .unwrap();
+            let got_q = write_dynamic_query(&mut b, &plan, layer, q, k, v).unwrap();
+            assert_eq!(bits(got_q.clone()), bits(want_q));
+            assert_eq!(got_q.dims(), [rows, heads, hd]);
+            let (ka, va) = a.merged_kv(layer).unwrap();
+            let (kb, vb) = b.merged_kv(layer).unwrap();
+            assert_eq!(bits(ka), bits(kb), "layer {layer} keys");
+            assert_eq!(bits(va), bits(vb), "layer {layer} values");
+        }
+        // A plan of an earlier merge: typed, and nothing written.
+        b.split();
+        b.push_frame(&per_layer(f, 5), &per_layer(f, 6), &[true; 3])
+            .unwrap();
+        b.merge().unwrap();
+        let packed = t([rows, heads + 2 * kvh, hd], 90);
+        let err = write_dynamic_query(
+            &mut b,
+            &plan,
+            0,
+            packed.clone().narrow(1, 0, heads),
+            packed.clone().narrow(1, heads, kvh),
+            packed.narrow(1, heads + kvh, kvh),
+        );
+        assert!(matches!(
+            err,
+            Err(reflex_cache::CacheError::StaleDynamicPlan { .. })
+        ));
+    }
+
+    /// [`dynamic_plan`] without its device check (the CPU runs the reference gathers).
+    fn dynamic_plan_for(
+        cache: &KvCache,
+        start: usize,
+        cos: &Tensor<2>,
+        sin: &Tensor<2>,
+    ) -> DynamicRowsPlan<GatherPlan> {
+        cache
+            .dynamic_rows_plan(
+                &KernelGather,
+                start,
+                cos.dims()[0],
+                cos.clone(),
+                sin.clone(),
+            )
+            .unwrap()
+    }
+
+    fn bits<const R: usize>(t: Tensor<R>) -> Vec<u32> {
+        t.into_data()
+            .try_into_vec::<f32>()
+            .unwrap()
+            .iter()
+            .map(|x| x.to_bits())
+            .collect()
     }
 }

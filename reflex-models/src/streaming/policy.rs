@@ -16,7 +16,7 @@ use super::captured::{CapturedLoop, LoopFn, LoopInputs, LoopKey};
 use super::captured_encode::{CapturedEncode, EncodeFn, EncodeInputs, EncodeKey};
 use super::encode::{Encoded, Older, Prefix, encode_frame, encode_prefix, encode_window};
 use super::error::StreamError;
-use super::gather::{dynamic_plan, write_dynamic};
+use super::gather::{dynamic_plan, write_dynamic_query};
 use super::report::{ActTiming, Chunk, MemoryReport, Observed, PolicyStats};
 use super::window::{Frame, StoredFrame, causal_drift};
 use super::{ModelGeometry, Strategy, StreamConfig, StreamingModel};
@@ -929,7 +929,8 @@ fn expert_mask<M: StreamingModel>(
 /// The [`SuffixAttention`] of the streaming cache: writes the expert's rotated K/V into `D`'s
 /// rows after the head rows (unless `write` is off: NaiveCache's later steps), then attends the
 /// merged active rows. The state lock is held only for the write and for taking the views. With
-/// a `dynamic` plan, keys given unrotated are rotated in the write's copy (one kernel).
+/// a `dynamic` plan, queries and keys given unrotated are rotated in the write's launch (one
+/// kernel for RoPE of Q and K and the write).
 struct MergedAttention<'a> {
     state: &'a Mutex<State>,
     mask: Tensor<4, Bool>,
@@ -949,15 +950,19 @@ impl SuffixAttention for MergedAttention<'_> {
         sin: &Tensor<2>,
     ) -> crate::Result<Tensor<3>> {
         let Some(plan) = self.dynamic.filter(|p| p.rows() == k.dims()[0]) else {
+            let q = reflex_kernels::rope(q, cos, sin)?;
             let k = reflex_kernels::rope(k, cos, sin)?;
             return self.attend(layer, q, k, v);
         };
-        let (mk, mv) = {
+        let (q, mk, mv) = {
             let mut st = lock(self.state);
-            if self.write {
-                write_dynamic(&mut st.cache, plan, layer, k, v)?;
-            }
-            st.cache.merged_kv(layer)?
+            let q = if self.write {
+                write_dynamic_query(&mut st.cache, plan, layer, q, k, v)?
+            } else {
+                reflex_kernels::rope(q, cos, sin)?
+            };
+            let (mk, mv) = st.cache.merged_kv(layer)?;
+            (q, mk, mv)
         };
         attend_rows(q, mk, mv, &self.mask)
     }
