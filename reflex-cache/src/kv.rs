@@ -85,7 +85,9 @@ pub trait WindowGather {
     type Plan;
 
     /// The plan of one merge: ring row `src_rows[r]` goes to merged row `dst_start + r`, its key
-    /// rotated with `cos[r]`, `sin[r]` (`[rows, head_dim / 2]`, f32).
+    /// rotated with `cos[r]`, `sin[r]` (`[rows, head_dim / 2]`, f32), and merged rows
+    /// `zero_rows` (disjoint from those) are set to zero in the same pass: the `D` region at a
+    /// merge, nothing for the denoising loop's `D` writes.
     ///
     /// # Errors
     /// The implementation's, wrapped.
@@ -95,6 +97,7 @@ pub trait WindowGather {
         dst_start: usize,
         cos: Tensor<2>,
         sin: Tensor<2>,
+        zero_rows: Range<usize>,
     ) -> Result<Self::Plan, GatherError>;
 
     /// One layer: writes the plan's rows into `merged_k`, `merged_v` (in place when they are
@@ -139,6 +142,7 @@ struct RunsPlan {
     dst_start: usize,
     cos: Tensor<2>,
     sin: Tensor<2>,
+    zero_rows: Range<usize>,
 }
 
 impl WindowGather for RunsGather {
@@ -150,6 +154,7 @@ impl WindowGather for RunsGather {
         dst_start: usize,
         cos: Tensor<2>,
         sin: Tensor<2>,
+        zero_rows: Range<usize>,
     ) -> Result<RunsPlan, GatherError> {
         let mut runs: Vec<(Range<usize>, usize)> = Vec::new();
         for (i, &r) in src_rows.iter().enumerate() {
@@ -163,6 +168,7 @@ impl WindowGather for RunsGather {
             dst_start,
             cos,
             sin,
+            zero_rows,
         })
     }
 
@@ -193,8 +199,18 @@ impl WindowGather for RunsGather {
             let v = ring_v.clone().slice([src.clone()]);
             write_rows(&mut merged_v, dst, v);
         }
+        zero_rows(&mut merged_k, &mut merged_v, &plan.zero_rows);
         Ok((merged_k, merged_v))
     }
+}
+
+/// Sets rows `rows` of a layer's merged K and V to zero, in place (nothing for an empty range).
+fn zero_rows(merged_k: &mut Tensor<3>, merged_v: &mut Tensor<3>, rows: &Range<usize>) {
+    if rows.is_empty() {
+        return;
+    }
+    merged_k.inplace(|b| b.slice_fill([rows.clone()], 0.0));
+    merged_v.inplace(|b| b.slice_fill([rows.clone()], 0.0));
 }
 
 /// The partitioned ring KV cache of one robot stream (batch 1).
@@ -537,8 +553,9 @@ impl KvCache {
     }
 
     /// Merges (`merge_caches`): writes `P` and the window's frames oldest first into each layer's
-    /// merged buffer, rotating every cached key at its position in `[P; window; D]`, and returns
-    /// the host-side description. `D` goes right after the frames, at `L + n·F`.
+    /// merged buffer, rotating every cached key at its position in `[P; window; D]`, zeroes `D`
+    /// (nothing of the previous chunk's denoising stays visible), and returns the host-side
+    /// description. `D` goes right after the frames, at `L + n·F`.
     ///
     /// The window is gathered as at most two runs of consecutive ring slots (one before the
     /// wrap, one after), each rotated and written with one op per layer.
@@ -549,8 +566,8 @@ impl KvCache {
         self.merge_with(&RunsGather)
     }
 
-    /// [`merge`](Self::merge) with the window written by `gather` (one call per layer, one plan
-    /// per merge) instead of this crate's ops; `P` is copied as in `merge`.
+    /// [`merge`](Self::merge) with the window written and `D` zeroed by `gather` (one call per
+    /// layer, one plan per merge) instead of this crate's ops; `P` is copied as in `merge`.
     ///
     /// # Errors
     /// [`CacheError::PrefixNotSet`]; [`CacheError::Gather`] if `gather` fails (the merged
@@ -571,11 +588,16 @@ impl KvCache {
                     .copied(),
             );
         }
+        let d = ctx.dynamic_offset()..ctx.dynamic_offset() + self.layout.dynamic_len();
         let plan = if src.is_empty() {
             None
         } else {
             let (cos, sin) = self.window_rope(positions);
-            Some(gather.plan(src, l, cos, sin).map_err(CacheError::Gather)?)
+            Some(
+                gather
+                    .plan(src, l, cos, sin, d.clone())
+                    .map_err(CacheError::Gather)?,
+            )
         };
         for buf in &mut self.layers {
             if l > 0 {
@@ -583,7 +605,12 @@ impl KvCache {
                     write_rows(&mut buf.merged_k, 0..l, buf.prefix_k.clone())
                         + write_rows(&mut buf.merged_v, 0..l, buf.prefix_v.clone());
             }
-            let Some(plan) = &plan else { continue };
+            let Some(plan) = &plan else {
+                self.merged_relocations +=
+                    u64::from(!buf.merged_k.can_mut()) + u64::from(!buf.merged_v.can_mut());
+                zero_rows(&mut buf.merged_k, &mut buf.merged_v, &d);
+                continue;
+            };
             self.merged_relocations +=
                 u64::from(!buf.merged_k.can_mut()) + u64::from(!buf.merged_v.can_mut());
             let (shape, dtype) = (buf.merged_k.shape(), buf.merged_k.dtype());
@@ -717,7 +744,7 @@ impl KvCache {
             });
         }
         let plan = gather
-            .plan((0..rows).collect(), offset + start, cos, sin)
+            .plan((0..rows).collect(), offset + start, cos, sin, 0..0)
             .map_err(CacheError::Gather)?;
         Ok(DynamicRowsPlan { plan, rows, offset })
     }
@@ -771,8 +798,8 @@ impl KvCache {
         }
     }
 
-    /// Zeroes the `D` region of every layer (start of a chunk: nothing of the previous chunk's
-    /// denoising stays visible).
+    /// Zeroes the `D` region of every layer, as a merge does (for a caller that reuses one merge
+    /// for several chunks).
     ///
     /// # Errors
     /// Not merged.
@@ -1054,6 +1081,56 @@ mod tests {
         ));
     }
 
+    /// Whatever a chunk wrote into `D`, the next merge starts it at zero: with this crate's ops,
+    /// with a plugged gather, and with an empty window (no gather at all).
+    #[test]
+    fn a_merge_zeroes_d_after_a_chunk_wrote_it() {
+        for device in devices() {
+            let (l, f, n, s) = (1, 2, 2, 3);
+            let lay = layout(l, f, n, s, 2);
+            let mut c = KvCache::new(lay, 10000.0, DType::F32, &device).unwrap();
+            let p = per_layer(2, l, 0.0, &device);
+            c.set_prefix(&p, &p, &[true]).unwrap();
+            let d_rows = |c: &KvCache, offset: usize| -> Vec<f32> {
+                (0..2)
+                    .flat_map(|layer| {
+                        let (k, v) = c.merged_kv(layer).unwrap();
+                        let (k, v) = (host(k), host(v));
+                        let at = offset * KVH * HD..(offset + s) * KVH * HD;
+                        [k[at.clone()].to_vec(), v[at].to_vec()].concat()
+                    })
+                    .collect()
+            };
+            let gather = RowGather { fail: false };
+            for (chunk, frames) in [1usize, 2, 2, 0].into_iter().enumerate() {
+                c.clear_window();
+                for i in 0..frames {
+                    let fr = per_layer(2, f, 100.0 * (i + 1) as f32, &device);
+                    c.push_frame(&fr, &fr, &[true, true]).unwrap();
+                }
+                let ctx = if chunk % 2 == 0 {
+                    c.merge().unwrap()
+                } else {
+                    c.merge_with(&gather).unwrap()
+                };
+                let d = ctx.dynamic_offset();
+                assert_eq!(d, l + frames * f);
+                assert_eq!(
+                    d_rows(&c, d),
+                    vec![0.0; 2 * 2 * s * KVH * HD],
+                    "chunk {chunk}"
+                );
+                // The chunk's denoising writes D (and the window rows stay as merged).
+                for layer in 0..2 {
+                    c.write_dynamic(layer, rows(s, 500.0, &device), rows(s, 600.0, &device))
+                        .unwrap();
+                }
+                assert!(d_rows(&c, d).iter().all(|&x| x >= 500.0));
+                c.split();
+            }
+        }
+    }
+
     #[test]
     fn partial_dynamic_writes_touch_only_their_rows() {
         for device in devices() {
@@ -1205,7 +1282,7 @@ mod tests {
     struct Planted;
 
     impl WindowGather for RowGather {
-        type Plan = (Vec<usize>, usize, Tensor<2>, Tensor<2>);
+        type Plan = (Vec<usize>, usize, Tensor<2>, Tensor<2>, Range<usize>);
 
         fn plan(
             &self,
@@ -1213,13 +1290,14 @@ mod tests {
             dst: usize,
             cos: Tensor<2>,
             sin: Tensor<2>,
+            zero: Range<usize>,
         ) -> Result<Self::Plan, GatherError> {
-            Ok((src, dst, cos, sin))
+            Ok((src, dst, cos, sin, zero))
         }
 
         fn gather(
             &self,
-            (src, dst, cos, sin): &Self::Plan,
+            (src, dst, cos, sin, zero): &Self::Plan,
             mut mk: Tensor<3>,
             mut mv: Tensor<3>,
             rk: &Tensor<3>,
@@ -1236,6 +1314,7 @@ mod tests {
                 let v = rv.clone().narrow(0, row, 1);
                 mv.inplace(|b| b.slice_assign([at], v));
             }
+            super::zero_rows(&mut mk, &mut mv, zero);
             Ok((mk, mv))
         }
     }

@@ -220,6 +220,7 @@ pub(crate) fn merge_gather(
         plan.cos().clone().into_dispatch(),
         plan.sin().clone().into_dispatch(),
         plan.dst_start(),
+        plan.zeroed().clone(),
     );
     (Tensor::from_dispatch(k), Tensor::from_dispatch(v))
 }

@@ -30,6 +30,7 @@ pub struct GatherPlan {
     cos: Tensor<2>,
     sin: Tensor<2>,
     rows: Tensor<1, Int>,
+    zeroed: Range<usize>,
 }
 
 impl GatherPlan {
@@ -71,7 +72,20 @@ impl GatherPlan {
             cos,
             sin,
             rows,
+            zeroed: 0..0,
         })
+    }
+
+    /// The plan with merged rows `rows` also set to zero by the gather (the merge's `D` region:
+    /// in the same launch on CUDA). They must not overlap the gathered rows; the gather checks.
+    pub fn with_zeroed(mut self, rows: Range<usize>) -> Self {
+        self.zeroed = rows;
+        self
+    }
+
+    /// Merged rows set to zero (empty: none).
+    pub fn zeroed(&self) -> &Range<usize> {
+        &self.zeroed
     }
 
     /// Rows gathered.
@@ -116,18 +130,19 @@ impl GatherPlan {
 }
 
 /// The merge gather of one layer: `merged_k[dst + r] = rotate(ring_k[src[r]])`,
-/// `merged_v[dst + r] = ring_v[src[r]]` for every plan row, written into the merged buffers
-/// (in place when they are uniquely owned) and returned.
+/// `merged_v[dst + r] = ring_v[src[r]]` for every plan row, and the plan's
+/// [`zeroed`](GatherPlan::zeroed) rows of both set to zero, written into the merged buffers (in
+/// place when they are uniquely owned) and returned.
 ///
-/// CUDA: one kernel for K and V (RoPE fused into the copy).
+/// CUDA: one kernel for K and V (RoPE fused into the copy, the zeroed rows in the same launch).
 /// Elsewhere: [`reference::merge_gather`], bitwise reflex-cache's merge of the window.
 ///
 /// # Shapes
 /// - `merged_k`, `merged_v`: `[M, KV, hd]`; `ring_k`, `ring_v`: `[R, KV, hd]`; same dtype
 ///
 /// # Errors
-/// Mismatched shapes, dtypes or devices; a ring row `≥ R`; `dst_start + rows > M`; cos/sin not
-/// `hd/2` wide.
+/// Mismatched shapes, dtypes or devices; a ring row `≥ R`; `dst_start + rows > M`; zeroed rows
+/// beyond `M` or over the gathered rows; cos/sin not `hd/2` wide.
 pub fn merge_gather(
     merged_k: Tensor<3>,
     merged_v: Tensor<3>,
@@ -136,11 +151,11 @@ pub fn merge_gather(
     plan: &GatherPlan,
 ) -> Result<(Tensor<3>, Tensor<3>), KernelError> {
     check_gather(&merged_k, &merged_v, ring_k, ring_v, plan)?;
-    if plan.is_empty() {
+    if plan.is_empty() && plan.zeroed().is_empty() {
         return Ok((merged_k, merged_v));
     }
     #[cfg(feature = "cuda")]
-    if crate::switch::use_kernel(&merged_k) {
+    if !plan.is_empty() && crate::switch::use_kernel(&merged_k) {
         return Ok(crate::cube::merge_gather(
             merged_k, merged_v, ring_k, ring_v, plan,
         ));
@@ -162,7 +177,8 @@ pub fn merge_gather(
 /// - as [`merge_gather`]; `q`: `[rows, H, hd]` (views allowed), same dtype → `[rows, H, hd]`
 ///
 /// # Errors
-/// [`merge_gather`]'s, and `q` not `[rows, H, hd]` in the merged buffers' dtype and device.
+/// [`merge_gather`]'s; `q` not `[rows, H, hd]` in the merged buffers' dtype and device; a plan
+/// that zeroes rows (the loop's `D` writes zero none).
 pub fn merge_gather_query(
     merged_k: Tensor<3>,
     merged_v: Tensor<3>,
@@ -172,6 +188,11 @@ pub fn merge_gather_query(
     plan: &GatherPlan,
 ) -> Result<(Tensor<3>, Tensor<3>, Tensor<3>), KernelError> {
     check_gather(&merged_k, &merged_v, ring_k, ring_v, plan)?;
+    if !plan.zeroed().is_empty() {
+        return Err(KernelError::Argument(
+            "a plan that zeroes rows cannot rotate queries",
+        ));
+    }
     check_float("q", &q)?;
     check_device("q", &q, &merged_k.device())?;
     let [qr, qh, qd] = q.dims();
@@ -245,6 +266,14 @@ fn check_gather(
     if plan.dst_start() + plan.len() > m {
         return Err(KernelError::Argument(
             "plan writes beyond the merged buffer",
+        ));
+    }
+    let z = plan.zeroed();
+    if !z.is_empty()
+        && (z.end > m || (z.start < plan.dst_start() + plan.len() && plan.dst_start() < z.end))
+    {
+        return Err(KernelError::Argument(
+            "plan zeroes rows beyond the merged buffer or over the gathered rows",
         ));
     }
     Ok(())
@@ -332,6 +361,45 @@ mod tests {
             assert!(rel < 2e-6, "rel {rel}");
             assert_eq!(bits(gk.narrow(0, 0, 3)), bits(merged_k.narrow(0, 0, 3)));
             assert_eq!(bits(gv.narrow(0, 15, 1)), bits(merged_v.narrow(0, 15, 1)));
+        }
+    }
+
+    #[test]
+    fn zeroed_rows_are_zero_and_checked() {
+        let (ring_rows, merged_rows) = (6, 12);
+        let table = reflex_cache::RopeTable::new(HD, 10000.0, 64);
+        let mut rng = Rng::new(9);
+        for device in devices() {
+            let (ring_k, ring_v) = (
+                buf(ring_rows, &mut rng, &device),
+                buf(ring_rows, &mut rng, &device),
+            );
+            let (mk, mv) = (
+                buf(merged_rows, &mut rng, &device),
+                buf(merged_rows, &mut rng, &device),
+            );
+            let (cos, sin) = table.cos_sin(&[2, 3, 4, 5], &device);
+            // The window at rows 2..6, `D` at 6..9 zeroed; rows 9.. untouched.
+            let plan = GatherPlan::new(vec![4, 5, 0, 1], 2, cos.clone(), sin.clone()).unwrap();
+            let (wk, wv) = merge_gather(mk.clone(), mv.clone(), &ring_k, &ring_v, &plan).unwrap();
+            let d = 6..9;
+            let zeroed = plan.clone().with_zeroed(d.clone());
+            let (gk, gv) = merge_gather(mk.clone(), mv.clone(), &ring_k, &ring_v, &zeroed).unwrap();
+            let fill = |t: Tensor<3>| t.slice_fill([d.clone()], 0.0);
+            assert_eq!(bits(gk), bits(fill(wk)));
+            assert_eq!(bits(gv), bits(fill(wv)));
+            for bad in [5..8, 0..3, 10..13] {
+                let p = plan.clone().with_zeroed(bad.clone());
+                assert!(
+                    merge_gather(mk.clone(), mv.clone(), &ring_k, &ring_v, &p).is_err(),
+                    "{bad:?}"
+                );
+            }
+            let q = Tensor::<3>::zeros([4, 2, HD], &device);
+            assert!(matches!(
+                merge_gather_query(mk, mv, &ring_k, &ring_v, q, &zeroed),
+                Err(KernelError::Argument(_))
+            ));
         }
     }
 

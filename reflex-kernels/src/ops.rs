@@ -111,7 +111,7 @@ pub trait FusedOps: Backend {
 
     /// The merge gather, in place: `merged_{k,v}` `[M, KV, hd]` get rows
     /// `dst_start..dst_start + R` from `ring_{k,v}` `[Rr, KV, hd]` at `rows` `[R]`, keys rotated
-    /// with `cos`/`sin` `[R, hd/2]`.
+    /// with `cos`/`sin` `[R, hd/2]`, and rows `zeroed` (disjoint) set to zero, in one launch.
     #[allow(clippy::too_many_arguments)]
     fn merge_gather(
         merged_k: FloatTensor<Self>,
@@ -122,6 +122,7 @@ pub trait FusedOps: Backend {
         cos: FloatTensor<Self>,
         sin: FloatTensor<Self>,
         dst_start: usize,
+        zeroed: core::ops::Range<usize>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>);
 
     /// [`FusedOps::merge_gather`] plus RoPE of the same rows' queries `q` `[R, H, hd]` (row `r`

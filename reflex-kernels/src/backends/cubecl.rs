@@ -426,11 +426,12 @@ impl FusedOps for CubeBackend {
         cos: FloatTensor<Self>,
         sin: FloatTensor<Self>,
         dst_start: usize,
+        zeroed: core::ops::Range<usize>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
         let (k, v, _) = merge_rows(
             [merged_k, merged_v],
             [ring_k, ring_v],
-            None,
+            Err(zeroed),
             rows,
             [cos, sin],
             dst_start,
@@ -452,7 +453,7 @@ impl FusedOps for CubeBackend {
         let (k, v, q) = merge_rows(
             [merged_k, merged_v],
             [ring_k, ring_v],
-            Some(q),
+            Ok(q),
             rows,
             [cos, sin],
             dst_start,
@@ -461,12 +462,13 @@ impl FusedOps for CubeBackend {
     }
 }
 
-/// The merge gather's launch, with the rows' queries rotated in the same launch when `q` is
-/// given (`[rows, H, hd]`, read in place when its head dim is unit-strided).
+/// The merge gather's launch, with either the rows' queries rotated in the same launch
+/// (`Ok(q)`, `[rows, H, hd]`, read in place when its head dim is unit-strided) or merged rows
+/// set to zero in it (`Err(rows)`, possibly empty).
 fn merge_rows(
     [merged_k, merged_v]: [CubeTensor; 2],
     [ring_k, ring_v]: [CubeTensor; 2],
-    q: Option<CubeTensor>,
+    extra: Result<CubeTensor, core::ops::Range<usize>>,
     rows: CubeTensor,
     [cos, sin]: [CubeTensor; 2],
     dst_start: usize,
@@ -486,7 +488,10 @@ fn merge_rows(
     // output): only the head dim must be unit-strided.
     let ring_k = inner_unit(ring_k);
     let ring_v = inner_unit(ring_v);
-    let q = q.map(inner_unit);
+    let (q, zeroed) = match extra {
+        Ok(q) => (Some(inner_unit(q)), 0..0),
+        Err(rows) => (None, rows),
+    };
     let rows = into_contiguous(rows);
     let cos = into_contiguous(cos);
     let sin = into_contiguous(sin);
@@ -532,6 +537,7 @@ fn merge_rows(
             cos.binding(),
             sin.binding(),
             [plan_rows, heads, half, dst_start],
+            [zeroed.start, zeroed.len()],
             [ks, vs],
             vector,
             tys,

@@ -642,7 +642,16 @@ impl Suite {
                     .cast(dtype);
             let positions: Vec<usize> = (dst..dst + src.len()).collect();
             let (cos, sin, c64, s64) = self.cos_sin(&positions, hd);
-            let plan = GatherPlan::new(src.clone(), dst, cos.clone(), sin.clone()).unwrap();
+            // A merge zeroes `D` (the rows after the window) in the same launch; the loop's `D`
+            // write (packed) zeroes nothing.
+            let zeroed = if packed {
+                0..0
+            } else {
+                dst + src.len()..merged_rows
+            };
+            let plan = GatherPlan::new(src.clone(), dst, cos.clone(), sin.clone())
+                .unwrap()
+                .with_zeroed(zeroed.clone());
             let copies = (mk.clone().add_scalar(0.0), mv.clone().add_scalar(0.0));
             let (gk, gv) = reflex_kernels::merge_gather(mk, mv, &ring_k, &ring_v, &plan).unwrap();
             let (gk, gv) = (host(gk), host(gv));
@@ -709,16 +718,34 @@ impl Suite {
                 &want_v,
                 false,
             );
-            // Rows outside the plan: untouched (compared as values; NaN nowhere there).
-            let outside: Vec<f64> = gk[..span.start]
-                .iter()
-                .chain(&gk[span.end..])
-                .copied()
-                .collect();
-            let init_out: Vec<f64> = widen(&init[..span.start])
-                .into_iter()
-                .chain(widen(&init[span.end..]))
-                .collect();
+            // The zeroed rows: exactly zero, in K and V.
+            if !zeroed.is_empty() {
+                let z = zeroed.start * row..zeroed.end * row;
+                let got: Vec<f64> = gk[z.clone()]
+                    .iter()
+                    .chain(&gv[z.clone()])
+                    .copied()
+                    .collect();
+                let zeros = vec![0.0; got.len()];
+                self.record_tol(
+                    "merge_gather.zero",
+                    case.clone(),
+                    dtype,
+                    &got,
+                    &zeros,
+                    &zeros,
+                    f64::MIN_POSITIVE,
+                );
+            }
+            // Rows outside the plan and the zeroed rows: untouched (compared as values; NaN
+            // nowhere there).
+            let kept = |v: &[f64], init: &[f64]| -> (Vec<f64>, Vec<f64>) {
+                (0..merged_rows)
+                    .filter(|r| !(dst..dst + src.len()).contains(r) && !zeroed.contains(r))
+                    .flat_map(|r| (r * row..(r + 1) * row).map(|i| (v[i], init[i])))
+                    .unzip()
+            };
+            let (outside, init_out) = kept(&gk, &widen(&init));
             self.record(
                 "merge_gather.rest",
                 case,

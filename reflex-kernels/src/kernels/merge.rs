@@ -66,10 +66,12 @@ fn merge_kernel<E: Float, I: Int, N: Size>(
     rows: &Tensor<I>,
     cos: &Tensor<Vector<f32, N>>,
     sin: &Tensor<Vector<f32, N>>,
+    kv_total: u32,
     total: u32,
     heads: u32,
     half_v: u32,
     dst_start: u32,
+    zero_start: u32,
     k_strides: Sequence<u32>,
     v_strides: Sequence<u32>,
     #[define(E, I)] _dtypes: [ElemType; 2],
@@ -79,21 +81,37 @@ fn merge_kernel<E: Float, I: Int, N: Size>(
     if pos >= total as usize {
         terminate!();
     }
-    gather_kv(
-        merged_k,
-        merged_v,
-        ring_k,
-        ring_v,
-        rows,
-        cos,
-        sin,
-        pos,
-        heads as usize,
-        half_v as usize,
-        dst_start as usize,
-        &k_strides,
-        &v_strides,
-    );
+    if pos < kv_total as usize {
+        gather_kv(
+            merged_k,
+            merged_v,
+            ring_k,
+            ring_v,
+            rows,
+            cos,
+            sin,
+            pos,
+            heads as usize,
+            half_v as usize,
+            dst_start as usize,
+            &k_strides,
+            &v_strides,
+        );
+    } else {
+        // The zeroed rows (the merge's `D`): merged row `zero_start + r`, head `h`, pair `i`.
+        let p = pos - kv_total as usize;
+        let half_v = half_v as usize;
+        let i = p % half_v;
+        let rest = p / half_v;
+        let h = rest % heads as usize;
+        let r = rest / heads as usize;
+        let dst = ((zero_start as usize + r) * heads as usize + h) * 2 * half_v + i;
+        let zero = Vector::<E, N>::cast_from(Vector::<f32, N>::new(0.0));
+        merged_k[dst] = zero;
+        merged_k[dst + half_v] = zero;
+        merged_v[dst] = zero;
+        merged_v[dst + half_v] = zero;
+    }
 }
 
 /// [`merge_kernel`] plus the queries of the same rows: units past the K/V part's `kv_total`
@@ -159,10 +177,11 @@ fn merge_query_kernel<E: Float, I: Int, N: Size>(
     }
 }
 
-/// Gathers `plan_rows` rows (`rows[r]` of the ring) into merged rows `dst_start + r`; the merged
-/// buffers contiguous `[*, heads, 2·half]`, the ring's K and V rows `2·half` wide with inner
-/// stride 1 at element strides `(row, head)` `k_strides`, `v_strides` (multiples of `vector`),
-/// `cos`/`sin` `[plan_rows, half]` f32.
+/// Gathers `plan_rows` rows (`rows[r]` of the ring) into merged rows `dst_start + r` and sets
+/// merged rows `zero_start..zero_start + zero_rows` to zero; the merged buffers contiguous
+/// `[*, heads, 2·half]`, the ring's K and V rows `2·half` wide with inner stride 1 at element
+/// strides `(row, head)` `k_strides`, `v_strides` (multiples of `vector`), `cos`/`sin`
+/// `[plan_rows, half]` f32.
 #[allow(clippy::too_many_arguments)]
 pub fn launch_merge(
     client: &Client,
@@ -174,6 +193,7 @@ pub fn launch_merge(
     cos: TensorBinding,
     sin: TensorBinding,
     [plan_rows, heads, half, dst_start]: [usize; 4],
+    [zero_start, zero_rows]: [usize; 2],
     [k_strides, v_strides]: [[usize; 2]; 2],
     vector: usize,
     [e, i]: [ElemType; 2],
@@ -184,7 +204,8 @@ pub fn launch_merge(
             .into_iter()
             .collect::<SequenceArg<u32>>()
     };
-    let total = plan_rows * heads * half_v;
+    let kv_total = plan_rows * heads * half_v;
+    let total = kv_total + zero_rows * heads * half_v;
     let units = 256.min(client.properties().hardware.max_units_per_cube.max(1) as usize);
     merge_kernel::launch(
         client,
@@ -198,10 +219,12 @@ pub fn launch_merge(
         rows.into_tensor_arg(),
         cos.into_tensor_arg(),
         sin.into_tensor_arg(),
+        kv_total as u32,
         total as u32,
         heads as u32,
         half_v as u32,
         dst_start as u32,
+        zero_start as u32,
         seq(k_strides),
         seq(v_strides),
         [e, i],

@@ -8,8 +8,8 @@ use crate::GatherPlan;
 
 /// Writes `merged_k[dst + r] = rotate(ring_k[src[r]], cos[r], sin[r])` and
 /// `merged_v[dst + r] = ring_v[src[r]]` for every row `r` of `plan`, one run of consecutive ring
-/// rows at a time (slice, rotate, `slice_assign`), as the cache does; in place when the merged
-/// buffers are uniquely owned.
+/// rows at a time (slice, rotate, `slice_assign`), then the plan's zeroed rows (`slice_fill`), as
+/// the cache does; in place when the merged buffers are uniquely owned.
 ///
 /// # Shapes
 /// - `merged_k`, `merged_v`: `[M, KV, hd]`; `ring_k`, `ring_v`: `[R, KV, hd]`
@@ -30,6 +30,11 @@ pub fn merge_gather(
         merged_k.inplace(|b| b.slice_assign([dst.clone()], k));
         let v = ring_v.clone().slice([run.src.clone()]);
         merged_v.inplace(|b| b.slice_assign([dst], v));
+    }
+    let zeroed = plan.zeroed().clone();
+    if !zeroed.is_empty() {
+        merged_k.inplace(|b| b.slice_fill([zeroed.clone()], 0.0));
+        merged_v.inplace(|b| b.slice_fill([zeroed], 0.0));
     }
     (merged_k, merged_v)
 }

@@ -2,6 +2,7 @@
 //! rotated inside the copy; in the denoising loop's `D` writes, the queries too), plugged into [`KvCache::merge_with`](reflex_cache::KvCache::merge_with)
 //! (reflex-cache cannot depend on reflex-kernels).
 
+use core::ops::Range;
 use std::cell::Cell;
 
 use burn::prelude::*;
@@ -20,8 +21,11 @@ impl WindowGather for KernelGather {
         dst_start: usize,
         cos: Tensor<2>,
         sin: Tensor<2>,
+        zero_rows: Range<usize>,
     ) -> Result<GatherPlan, GatherError> {
-        GatherPlan::new(src_rows, dst_start, cos, sin).map_err(GatherError::new)
+        GatherPlan::new(src_rows, dst_start, cos, sin)
+            .map(|p| p.with_zeroed(zero_rows))
+            .map_err(GatherError::new)
     }
 
     fn gather(
@@ -36,8 +40,9 @@ impl WindowGather for KernelGather {
     }
 }
 
-/// The merge: the fused gather where reflex-kernels has kernels for the cache's device (and
-/// they are enabled), else the cache's own ops (the CPU path, bitwise as before).
+/// The merge (`D` zeroed with it): the fused gather where reflex-kernels has kernels for the
+/// cache's device (and they are enabled; `D` zeroed in the gather's launch), else the cache's
+/// own ops (the CPU path, bitwise as before).
 pub(super) fn merge(cache: &mut KvCache) -> Result<MergedContext, reflex_cache::CacheError> {
     if reflex_kernels::fused_enabled() && is_kernel_device(cache.device()) {
         cache.merge_with(&KernelGather)
@@ -80,8 +85,9 @@ impl WindowGather for QueryGather {
         dst_start: usize,
         cos: Tensor<2>,
         sin: Tensor<2>,
+        zero_rows: Range<usize>,
     ) -> Result<GatherPlan, GatherError> {
-        KernelGather.plan(src_rows, dst_start, cos, sin)
+        KernelGather.plan(src_rows, dst_start, cos, sin, zero_rows)
     }
 
     fn gather(

@@ -626,8 +626,8 @@ impl<M: StreamingModel> StreamingPolicy<M> {
                     (st.window.iter().map(|f| f.seq_id).collect(), drift)
                 }
             };
+            // `D` starts the chunk at zero: the merge zeroes it.
             let merged = super::gather::merge(&mut st.cache)?;
-            st.cache.reset_dynamic()?;
             (merged, frames, drift)
         };
         let settled = self.settle();
