@@ -170,8 +170,10 @@ pub fn merge_gather(
 /// suffix rows) → (merged K, merged V, rotated `q`, contiguous).
 ///
 /// CUDA: one kernel for the write and both rotations (the loop's RoPE of Q is then no launch of
-/// its own). Elsewhere: [`reference::merge_gather`] then [`reference::rotate_half`], bitwise
-/// [`merge_gather`] then [`crate::rope`].
+/// its own); K and V are [`merge_gather`]'s bits, Q the RoPE kernel's values to one bf16
+/// rounding (NVRTC's FMA contraction differs between the kernels). Elsewhere:
+/// [`reference::merge_gather`] then [`reference::rotate_half`], bitwise [`merge_gather`] then
+/// [`crate::rope`].
 ///
 /// # Shapes
 /// - as [`merge_gather`]; `q`: `[rows, H, hd]` (views allowed), same dtype → `[rows, H, hd]`

@@ -605,9 +605,9 @@ impl Suite {
             let row = kvh * hd;
             let (ring_k, rk) = normal(&mut self.rng, [ring_rows, kvh, hd], 1.0, &dev, dtype);
             let (ring_v, rv) = normal(&mut self.rng, [ring_rows, kvh, hd], 1.0, &dev, dtype);
-            let (ring_k, ring_v, q) = if packed {
+            let (ring_k, ring_v, q, qv_host) = if packed {
                 // [rows, 8·hd | K | V], viewed back as Q, K and V (no copies).
-                let (q, _) = normal(&mut self.rng, [ring_rows, 8 * hd], 1.0, &dev, dtype);
+                let (q, qv) = normal(&mut self.rng, [ring_rows, 8 * hd], 1.0, &dev, dtype);
                 let all = Tensor::cat(
                     vec![
                         q,
@@ -623,9 +623,10 @@ impl Suite {
                     view(8 * hd, row, kvh),
                     view(8 * hd + row, row, kvh),
                     Some(view(0, 8 * hd, 8)),
+                    qv,
                 )
             } else {
-                (ring_k, ring_v, None)
+                (ring_k, ring_v, None, Vec::new())
             };
             let src: Vec<usize> = slots.iter().flat_map(|s| s * f..(s + 1) * f).collect();
             // Poison the plan's rows of the merged buffer; the others must stay as they were.
@@ -657,16 +658,27 @@ impl Suite {
             let (gk, gv) = (host(gk), host(gv));
             let span = dst * row..(dst + src.len()) * row;
             if let Some(q) = q {
-                // The loop's write with its queries rotated in the same launch: the bits of the
-                // gather and of the RoPE kernel.
+                // The loop's write with its queries rotated in the same launch: K and V the
+                // gather's bits; Q the RoPE kernel's values (NVRTC may contract the rotation into
+                // FMAs differently in the two kernels: one bf16 rounding apart, H100 2026-12-14).
                 let (mk, mv) = copies;
                 let (qk, qv, qq) =
                     reflex_kernels::merge_gather_query(mk, mv, &ring_k, &ring_v, q.clone(), &plan)
                         .unwrap();
                 let roped = host(reflex_kernels::rope(q, &cos, &sin).unwrap());
-                let case = format!("{} rows, 8 heads + kv {kvh}×{hd}, bits", src.len());
+                let want_q = oracle::rope(&widen(&qv_host), &c64, &s64, src.len(), 8, hd);
+                let case = format!("{} rows, 8 heads + kv {kvh}×{hd}", src.len());
+                self.record(
+                    "merge_query.q",
+                    format!("{case} ≈ rope kernel"),
+                    dtype,
+                    &host(qq),
+                    &roped,
+                    &want_q,
+                    false,
+                );
+                let case = format!("{case}, bits");
                 for (what, got, want) in [
-                    ("merge_query.q", host(qq), roped),
                     ("merge_query.k", host(qk), gk.clone()),
                     ("merge_query.v", host(qv), gv.clone()),
                 ] {

@@ -6,7 +6,9 @@
 use cubecl::prelude::*;
 
 /// Rotate-half of one head's element pair `i`, `i + half` (`x[src..]` → `out[dst..]`) in f32,
-/// with `c`, `s` of its row: the expression of the RoPE kernel, so the bits are its bits.
+/// with `c`, `s` of its row: the RoPE kernel's expression. NVRTC may contract it into FMAs
+/// differently in each kernel, so on a GPU the two can be one rounding apart (kernel-selftest's
+/// `merge_query.q` measured it on an H100).
 #[cube]
 fn rotate_pair<E: Float, N: Size>(
     x: &Tensor<Vector<E, N>>,
