@@ -137,7 +137,8 @@ pub fn attention_double_buffer() -> bool {
 /// Whether the tensor-core GEMM sums its K splits inside one thread-block cluster (sm_90;
 /// distributed shared memory, no f32 workspace, no reduce kernel) instead of with a second
 /// kernel (off by default). The sum runs in the same split order, so the bits do not change.
-/// An A/B knob (`reflex bench --gemm-reduce cluster`).
+/// An A/B knob (`reflex bench --gemm-reduce cluster`). With [`set_gemm_glu`] it made Pi0's loop
+/// 1.01× slower on an H100 (bench/gpu/RESULTS.md, 2026-12-14), so it stays off.
 pub fn set_gemm_cluster_reduce(enabled: bool) {
     GEMM_CLUSTER.store(enabled, Ordering::Relaxed);
 }
