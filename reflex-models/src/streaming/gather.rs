@@ -141,12 +141,9 @@ mod tests {
 
     use super::*;
 
-    /// On the CPU the kernel gather runs reflex-kernels' reference: bitwise the cache's merge.
-    #[test]
-    fn kernel_gather_is_bitwise_the_cache_merge() {
-        let device = Device::flex();
-        let (l, f, n, s, layers, kvh, hd) = (2, 5, 3, 4, 2, 1, 8);
-        let layout = CacheLayout::new(
+    /// A cache layout of `[prefix, frame, max frames, D]` rows and `[layers, kv heads, head dim]`.
+    fn layout([l, f, n, s]: [usize; 4], [layers, kvh, hd]: [usize; 3]) -> CacheLayout {
+        CacheLayout::new(
             Regions {
                 prefix_len: l,
                 frame_len: f,
@@ -159,7 +156,15 @@ mod tests {
                 head_dim: hd,
             },
         )
-        .unwrap();
+        .unwrap()
+    }
+
+    /// On the CPU the kernel gather runs reflex-kernels' reference: bitwise the cache's merge.
+    #[test]
+    fn kernel_gather_is_bitwise_the_cache_merge() {
+        let device = Device::flex();
+        let (l, f, n, s, layers, kvh, hd) = (2, 5, 3, 4, 2, 1, 8);
+        let layout = layout([l, f, n, s], [layers, kvh, hd]);
         let mut a = KvCache::new(layout, 10000.0, DType::F32, &device).unwrap();
         let mut b = KvCache::new(layout, 10000.0, DType::F32, &device).unwrap();
         let rows = |r: usize, seed: u64| {
@@ -205,20 +210,7 @@ mod tests {
     fn dynamic_write_with_queries_is_bitwise_rope_then_write() {
         let device = Device::flex();
         let (l, f, n, s, layers, kvh, hd, heads) = (2, 3, 2, 4, 2, 1, 8, 3);
-        let layout = CacheLayout::new(
-            Regions {
-                prefix_len: l,
-                frame_len: f,
-                max_frames: n,
-                dynamic_len: s,
-            },
-            KvShape {
-                layers,
-                kv_heads: kvh,
-                head_dim: hd,
-            },
-        )
-        .unwrap();
+        let layout = layout([l, f, n, s], [layers, kvh, hd]);
         let t = |shape: [usize; 3], seed: u64| {
             let v = crate::noise::gaussian(seed, shape.iter().product());
             Tensor::<3>::from_data(burn::tensor::TensorData::new(v, shape), &device)
