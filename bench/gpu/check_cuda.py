@@ -8,10 +8,12 @@ NVRTC and ptxas come from NVIDIA's PyPI wheels (CUDA 12.9: the device runs CUDA 
 whose register counts matched 12.9's on the attention kernel, 219, on 2026-12-13), downloaded once
 into the cache directory. The texts come from `cuda-texts DIR` (reflex-kernels' bin).
 
-    python3 bench/gpu/check_cuda.py [--texts DIR] [--cache DIR]
+    python3 bench/gpu/check_cuda.py [--texts DIR] [--cache DIR] [--cubecl]
 
 Without --texts it builds the workspace's bins and tests (debug, CPU: what `cargo test --workspace`
-built) and runs cuda-texts. Exit status: 0 all texts fit, 1 a text failed, 3 the wheels could not be fetched
+built) and runs cuda-texts. With --cubecl (local, not CI) --texts must be the output of a cuda-texts
+built with the `cuda` feature, whose `cubecl_*.cu` texts (cubecl kernels' CUDA C++) include CUDA's
+headers: the CUDA runtime wheel is fetched for them too. Exit status: 0 all texts fit, 1 a text failed, 3 the wheels could not be fetched
 (no check ran; .ci/run warns and goes on).
 """
 import argparse
@@ -26,6 +28,7 @@ import tempfile
 import zipfile
 
 WHEELS = ["nvidia-cuda-nvrtc-cu12==12.9.86", "nvidia-cuda-nvcc-cu12==12.9.86"]
+RUNTIME_WHEEL = "nvidia-cuda-runtime-cu12==12.9.79"  # headers only, for --cubecl
 ARCH = "sm_90a"
 REGISTERS_PER_SM = 65536
 ATTN_THREADS = 128
@@ -52,12 +55,30 @@ def fetch(cache):
     return sorted(lib)[0], ptxas
 
 
-def nvrtc_ptx(nvrtc, source, name):
+def fetch_headers(cache):
+    """The include directory of CUDA's runtime headers (cuda_bf16.h, which cubecl's CUDA C++
+    includes), downloading the runtime wheel when absent."""
+    inc = os.path.join(cache, "nvidia/cuda_runtime/include")
+    if not os.path.exists(os.path.join(inc, "cuda_bf16.h")):
+        wheels = os.path.join(cache, "wheels")
+        got = subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps",
+                              "--only-binary=:all:", "--platform", "manylinux2014_x86_64",
+                              "-d", wheels, RUNTIME_WHEEL])
+        if got.returncode:
+            print("check_cuda.py: could not download " + RUNTIME_WHEEL, file=sys.stderr)
+            sys.exit(3)
+        for w in glob.glob(os.path.join(wheels, "nvidia_cuda_runtime*.whl")):
+            zipfile.ZipFile(w).extractall(cache)
+    return inc
+
+
+def nvrtc_ptx(nvrtc, source, name, includes=()):
     """(ptx, None) or (None, the compiler's log)."""
     prog = ctypes.c_void_p()
     if nvrtc.nvrtcCreateProgram(ctypes.byref(prog), source.encode(), name.encode(), 0, None, None):
         return None, "nvrtcCreateProgram failed"
     opts = [f"--gpu-architecture={ARCH}".encode(), b"-lineinfo"]
+    opts += [f"-I{d}".encode() for d in includes]
     rc = nvrtc.nvrtcCompileProgram(prog, len(opts), (ctypes.c_char_p * len(opts))(*opts))
     size = ctypes.c_size_t()
     nvrtc.nvrtcGetProgramLogSize(prog, ctypes.byref(size))
@@ -112,9 +133,12 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--texts", help="the directory cuda-texts wrote (default: run it)")
     ap.add_argument("--cache", default=os.path.expanduser("~/.cache/reflex-nvrtc"))
+    ap.add_argument("--cubecl", action="store_true",
+                    help="also compile cubecl_*.cu texts, with CUDA's headers (local check)")
     args = ap.parse_args()
     lib, ptxas = fetch(args.cache)
     nvrtc = ctypes.CDLL(lib)
+    includes = [fetch_headers(args.cache)] if args.cubecl else []
     with tempfile.TemporaryDirectory() as tmp:
         texts = args.texts
         if texts is None:
@@ -124,7 +148,9 @@ def main():
         print(f"| text | entry | registers | spill bytes | shared bytes |\n|---|---|---|---|---|")
         for path in sorted(glob.glob(os.path.join(texts, "*.cu"))):
             name = os.path.basename(path)[:-3]
-            ptx, log = nvrtc_ptx(nvrtc, open(path).read(), name + ".cu")
+            if name.startswith("cubecl_") and not includes:
+                continue
+            ptx, log = nvrtc_ptx(nvrtc, open(path).read(), name + ".cu", includes)
             if ptx is None:
                 failures.append(f"{name}: NVRTC failed:\n{log}")
                 continue

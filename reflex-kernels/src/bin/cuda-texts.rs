@@ -2,7 +2,8 @@
 //! the models run (Pi0's expert and prefix GEMMs, the loop's attention at N = 1 and N = 10 with
 //! each variant, SigLIP's double-buffered in f16), one `.cu` file per case, for `bench/gpu/check_cuda.py` to
 //! compile with NVRTC and ptxas where there is no GPU. Needs no `cuda` feature: the plans are
-//! pure bookkeeping.
+//! pure bookkeeping. Built with it, it also writes cubecl kernels' CUDA C++ (`cubecl_*.cu`, made
+//! without a device: `kernels::merge::cuda_sources`).
 //!
 //! Usage: `cuda-texts DIR`
 
@@ -114,6 +115,14 @@ fn main() {
         "attention_siglip_f16".into(),
         siglip.defines() + COMMON + ATTENTION,
     ));
+    // Built with `cuda`: the cubecl kernels' CUDA C++ too, as cubecl makes it for an sm_90
+    // device (they include CUDA's headers: check_cuda.py --cubecl).
+    #[cfg(feature = "cuda")]
+    cases.extend(
+        reflex_kernels::kernels::merge::cuda_sources(4)
+            .into_iter()
+            .map(|(name, text)| (format!("cubecl_{name}"), text)),
+    );
     for (name, text) in &cases {
         std::fs::write(dir.join(format!("{name}.cu")), text).expect("write a text");
     }

@@ -284,3 +284,65 @@ pub fn launch_merge_query(
         [e, i],
     );
 }
+
+/// The CUDA C++ of both merge kernels for bf16 rows of `vector` elements per access (the loop's
+/// and the merge's: 4), as cubecl compiles them on an sm_90 device ([`super::offline`]).
+pub fn cuda_sources(vector: usize) -> Vec<(String, String)> {
+    use super::offline::{cuda_source, device, sequence_arg, settings, target, tensor_arg};
+    let t = tensor_arg;
+    let dtypes = [
+        ElemType::Float(cubecl::ir::FloatKind::BF16),
+        ElemType::Int(cubecl::ir::IntKind::I32),
+    ];
+    let merge = merge_kernel::MergeKernel::new(
+        settings(256),
+        device(),
+        target(),
+        t(),
+        t(),
+        t(),
+        t(),
+        t(),
+        t(),
+        t(),
+        (),
+        (),
+        (),
+        (),
+        (),
+        (),
+        sequence_arg(2),
+        sequence_arg(2),
+        vector,
+        dtypes,
+    );
+    let query = merge_query_kernel::MergeQueryKernel::new(
+        settings(256),
+        device(),
+        target(),
+        t(),
+        t(),
+        t(),
+        t(),
+        t(),
+        t(),
+        t(),
+        t(),
+        t(),
+        (),
+        (),
+        (),
+        (),
+        (),
+        (),
+        sequence_arg(2),
+        sequence_arg(2),
+        sequence_arg(2),
+        vector,
+        dtypes,
+    );
+    vec![
+        ("merge_bf16".to_string(), cuda_source(&merge)),
+        ("merge_query_bf16".to_string(), cuda_source(&query)),
+    ]
+}

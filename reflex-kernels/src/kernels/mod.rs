@@ -16,6 +16,7 @@ pub mod gemm_tc;
 pub mod gemv;
 pub mod merge;
 pub mod norm;
+pub(crate) mod offline;
 pub mod poison;
 pub mod precompiled;
 
