@@ -809,8 +809,7 @@ impl KvCache {
         for buf in &mut self.layers {
             self.merged_relocations +=
                 u64::from(!buf.merged_k.can_mut()) + u64::from(!buf.merged_v.can_mut());
-            buf.merged_k.inplace(|b| b.slice_fill([rows.clone()], 0.0));
-            buf.merged_v.inplace(|b| b.slice_fill([rows.clone()], 0.0));
+            zero_rows(&mut buf.merged_k, &mut buf.merged_v, &rows);
         }
         Ok(())
     }

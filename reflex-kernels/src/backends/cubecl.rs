@@ -431,7 +431,7 @@ impl FusedOps for CubeBackend {
         let (k, v, _) = merge_rows(
             [merged_k, merged_v],
             [ring_k, ring_v],
-            Err(zeroed),
+            MergeExtra::Zero(zeroed),
             rows,
             [cos, sin],
             dst_start,
@@ -453,7 +453,7 @@ impl FusedOps for CubeBackend {
         let (k, v, q) = merge_rows(
             [merged_k, merged_v],
             [ring_k, ring_v],
-            Ok(q),
+            MergeExtra::Query(q),
             rows,
             [cos, sin],
             dst_start,
@@ -462,13 +462,22 @@ impl FusedOps for CubeBackend {
     }
 }
 
-/// The merge gather's launch, with either the rows' queries rotated in the same launch
-/// (`Ok(q)`, `[rows, H, hd]`, read in place when its head dim is unit-strided) or merged rows
-/// set to zero in it (`Err(rows)`, possibly empty).
+/// What the merge gather's launch does besides the K/V rows.
+// Moved once into the launch, never stored: boxing the tensor would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+enum MergeExtra {
+    /// Rotates the rows' queries `[rows, H, hd]` (read in place when the head dim is
+    /// unit-strided) into a new contiguous tensor.
+    Query(CubeTensor),
+    /// Sets these merged rows to zero (possibly none).
+    Zero(core::ops::Range<usize>),
+}
+
+/// The merge gather's launch, with its [`MergeExtra`] in the same launch.
 fn merge_rows(
     [merged_k, merged_v]: [CubeTensor; 2],
     [ring_k, ring_v]: [CubeTensor; 2],
-    extra: Result<CubeTensor, core::ops::Range<usize>>,
+    extra: MergeExtra,
     rows: CubeTensor,
     [cos, sin]: [CubeTensor; 2],
     dst_start: usize,
@@ -489,8 +498,8 @@ fn merge_rows(
     let ring_k = inner_unit(ring_k);
     let ring_v = inner_unit(ring_v);
     let (q, zeroed) = match extra {
-        Ok(q) => (Some(inner_unit(q)), 0..0),
-        Err(rows) => (None, rows),
+        MergeExtra::Query(q) => (Some(inner_unit(q)), 0..0),
+        MergeExtra::Zero(rows) => (None, rows),
     };
     let rows = into_contiguous(rows);
     let cos = into_contiguous(cos);

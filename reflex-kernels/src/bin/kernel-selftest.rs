@@ -653,15 +653,17 @@ impl Suite {
             let plan = GatherPlan::new(src.clone(), dst, cos.clone(), sin.clone())
                 .unwrap()
                 .with_zeroed(zeroed.clone());
-            let copies = (mk.clone().add_scalar(0.0), mv.clone().add_scalar(0.0));
+            // Fresh buffers for the query variant (the gather below writes `mk`, `mv` in place).
+            let copies = q
+                .as_ref()
+                .map(|_| (mk.clone().add_scalar(0.0), mv.clone().add_scalar(0.0)));
             let (gk, gv) = reflex_kernels::merge_gather(mk, mv, &ring_k, &ring_v, &plan).unwrap();
             let (gk, gv) = (host(gk), host(gv));
             let span = dst * row..(dst + src.len()) * row;
-            if let Some(q) = q {
+            if let (Some(q), Some((mk, mv))) = (q, copies) {
                 // The loop's write with its queries rotated in the same launch: K and V the
                 // gather's bits; Q the RoPE kernel's values (NVRTC may contract the rotation into
                 // FMAs differently in the two kernels: one bf16 rounding apart, H100 2026-12-14).
-                let (mk, mv) = copies;
                 let (qk, qv, qq) =
                     reflex_kernels::merge_gather_query(mk, mv, &ring_k, &ring_v, q.clone(), &plan)
                         .unwrap();

@@ -7,7 +7,7 @@
 
 use cubecl::prelude::*;
 
-use super::grid_1d;
+use super::{flat_pos, grid_1d};
 
 /// tanh GELU on the gate branch.
 pub const ACT_GELU_TANH: u32 = 0;
@@ -19,12 +19,6 @@ const UNITS: usize = 256;
 
 fn units(client: &Client) -> usize {
     UNITS.min(client.properties().hardware.max_units_per_cube.max(1) as usize)
-}
-
-/// The flat index of this unit over a grid of `CUBE_COUNT_X × CUBE_COUNT_Y` cubes.
-#[cube]
-fn flat_pos() -> usize {
-    (CUBE_POS_Y * CUBE_COUNT_X + CUBE_POS_X) as usize * CUBE_DIM as usize + UNIT_POS as usize
 }
 
 /// `act(g)` in f32: tanh GELU or SiLU.

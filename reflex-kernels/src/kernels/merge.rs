@@ -5,6 +5,8 @@
 
 use cubecl::prelude::*;
 
+use super::flat_pos;
+
 /// Rotate-half of one head's element pair `i`, `i + half` (`x[src..]` → `out[dst..]`) in f32,
 /// with `c`, `s` of its row: the RoPE kernel's expression. NVRTC may contract it into FMAs
 /// differently in each kernel, so on a GPU the two can be one rounding apart (kernel-selftest's
@@ -78,8 +80,7 @@ fn merge_kernel<E: Float, I: Int, N: Size>(
     v_strides: Sequence<u32>,
     #[define(E, I)] _dtypes: [ElemType; 2],
 ) {
-    let pos =
-        (CUBE_POS_Y * CUBE_COUNT_X + CUBE_POS_X) as usize * CUBE_DIM as usize + UNIT_POS as usize;
+    let pos = flat_pos();
     if pos >= total as usize {
         terminate!();
     }
@@ -143,8 +144,7 @@ fn merge_query_kernel<E: Float, I: Int, N: Size>(
     q_strides: Sequence<u32>,
     #[define(E, I)] _dtypes: [ElemType; 2],
 ) {
-    let pos =
-        (CUBE_POS_Y * CUBE_COUNT_X + CUBE_POS_X) as usize * CUBE_DIM as usize + UNIT_POS as usize;
+    let pos = flat_pos();
     if pos >= total as usize {
         terminate!();
     }

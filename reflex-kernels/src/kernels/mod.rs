@@ -79,3 +79,9 @@ pub(crate) fn grid_1d(n: usize) -> CubeCount {
     let y = n.div_ceil(x).max(1);
     CubeCount::Static(x as u32, y as u32, 1)
 }
+
+/// The flat index of this unit over a [`grid_1d`] of `CUBE_COUNT_X × CUBE_COUNT_Y` cubes.
+#[cube]
+pub(crate) fn flat_pos() -> usize {
+    (CUBE_POS_Y * CUBE_COUNT_X + CUBE_POS_X) as usize * CUBE_DIM as usize + UNIT_POS as usize
+}

@@ -3,10 +3,11 @@
 
 use cubecl::prelude::*;
 
+use super::flat_pos;
+
 #[cube(launch)]
 fn poison_kernel<E: Float>(out: &mut Tensor<E>, n: u32, #[define(E)] _dtype: ElemType) {
-    let pos =
-        (CUBE_POS_Y * CUBE_COUNT_X + CUBE_POS_X) as usize * CUBE_DIM as usize + UNIT_POS as usize;
+    let pos = flat_pos();
     if pos < n as usize {
         out[pos] = E::new(f32::NAN);
     }
