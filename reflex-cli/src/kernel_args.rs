@@ -1,7 +1,7 @@
 //! The tensor-core GEMM's A/B flags, shared by `reflex bench` and `reflex selftest`: each sets
 //! its `reflex_kernels` switch only when given, so the library's default stands otherwise.
 
-/// `--gemm-reduce`, `--gemm-glu`, `--gemm-ctas-per-sm`.
+/// `--gemm-reduce`, `--gemm-glu`, `--gemm-ctas-per-sm`, `--l2-prefetch`.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct GemmArgs {
     /// How the tensor-core GEMM sums its K splits (the expert's few rows split K): `kernel`, a
@@ -19,6 +19,37 @@ pub struct GemmArgs {
     /// splits, more weight bytes in flight. An A/B knob.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=8))]
     pub gemm_ctas_per_sm: Option<u16>,
+    /// What the denoising loop warms in L2 after each layer's QKV projection: `layer` (the
+    /// output projection, gate/up, down and the next layer's QKV), `attention` (the output
+    /// projection and gate/up), `layer-kv` (`layer` and the next layer's merged keys and values)
+    /// or `off`. Default: the library's (`reflex_kernels::l2_prefetch`).
+    /// An A/B knob; results do not depend on it.
+    #[arg(long, value_enum)]
+    pub l2_prefetch: Option<L2PrefetchArg>,
+}
+
+/// `--l2-prefetch`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum L2PrefetchArg {
+    /// No prefetch.
+    Off,
+    /// The output projection and gate/up.
+    Attention,
+    /// The rest of the layer and the next layer's QKV.
+    Layer,
+    /// `layer`, and the next layer's merged keys and values.
+    LayerKv,
+}
+
+impl From<L2PrefetchArg> for reflex_kernels::L2Prefetch {
+    fn from(a: L2PrefetchArg) -> Self {
+        match a {
+            L2PrefetchArg::Off => Self::Off,
+            L2PrefetchArg::Attention => Self::Attention,
+            L2PrefetchArg::Layer => Self::Layer,
+            L2PrefetchArg::LayerKv => Self::LayerKv,
+        }
+    }
 }
 
 /// `--gemm-reduce`.
@@ -50,6 +81,9 @@ impl GemmArgs {
         }
         if let Some(n) = self.gemm_ctas_per_sm {
             reflex_kernels::set_gemm_ctas_per_sm(n.into());
+        }
+        if let Some(p) = self.l2_prefetch {
+            reflex_kernels::set_l2_prefetch(p.into());
         }
     }
 }

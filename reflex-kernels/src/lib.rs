@@ -35,6 +35,7 @@
 //! | [`rope`] | rotate-half RoPE in one kernel, reading strided head views | reflex-cache `apply_rotate_half` |
 //! | [`merge_gather`], [`merge_gather_query`] | ring rows → merged buffer in logical order, keys rotated, values copied, the merge's `D` rows zeroed ([`GatherPlan::with_zeroed`]), in place, one kernel per layer for K and V; the source rows may be strided views (the denoising loop writes `D` this way from the packed QKV output, keys rotated in the copy, and with `merge_gather_query` the step's queries rotated in the same launch) | reflex-cache's merge (slice, rotate, `slice_assign` per run, `slice_fill` of `D`); then `rope` of the queries |
 //! | [`linear`] | bf16/f16: cuBLASLt from [`CUBLASLT_MIN_ROWS`] rows up where `libcublasLt` and CUPTI load (enqueued on cubecl's own stream, found by a CUPTI callback around one probe launch, so it orders with burn's kernels and records into CUDA graphs; [`cublaslt_status`] says which ran and why), else the tensor-core GEMM (hand-written CUDA C++ `kernels/gemm_tc.cu` compiled by NVRTC through cubecl: mma.sync m16n8k16, ldmatrix, a 3-stage cp.async pipeline, swizzled shared memory; split-K plus a reduce kernel when the output tiles do not cover the device, or with [`set_gemm_cluster_reduce`] the splits of a tile as one thread-block cluster summing in distributed shared memory, the same bits; bias fused before the one rounding); burn's `Linear` otherwise | burn's `Linear` |
+//! | [`prefetch_l2`] | up to four weights per launch warmed in L2 by Hopper's bulk prefetch (`kernels/prefetch_l2.cu`), issued after each layer's QKV projection so the loop's GEMMs find their weights there ([`set_l2_prefetch`] the A/B switch); the kernel ends before the copies do | nothing (no L2 to warm) |
 //! | [`matmul`] | `x·w` with an explicit [`GemmStrategy`]: the tensor-core GEMM, burn's autotuned matmul or cubek's default strategy, for the GEMM A/B of `kernel-bench` | `x.matmul(w)` |
 //! | [`dynamic_attention`] | bf16/f16: tensor-core flash decoding (`kernels/attention_tc.cu`: a KV head's (token, head) rows as one mma problem, 64 rows × one key split per CTA, f32 online softmax, head dims padded to a multiple of 64; by default double-buffered where they pad to 128 or more, half of Q in registers and two K/V slots, with the split partials normalised in the operand type; [`set_attention_double_buffer`], [`set_attention_partials_16bit`] and [`set_attention_s_chains4`] are the A/B switches); f32: FFMA flash decoding, one cube per (key split, query token, KV head), one plane per query head; a combine kernel over splits | reflex-models' `attention` |
 //!
@@ -92,6 +93,7 @@ mod merge;
 mod norm;
 pub mod oracle;
 mod packed;
+mod prefetch;
 mod profiler;
 pub mod reference;
 mod residual;
@@ -123,6 +125,7 @@ pub use norm::{
     residual_rms_norm, rms_norm,
 };
 pub use packed::{GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, SeparateQkv};
+pub use prefetch::{L2Prefetch, l2_prefetch, prefetch_l2, set_l2_prefetch};
 pub use profiler::{ProfilerRange, profiler_range};
 pub use residual::gated_residual;
 pub use rope::rope;

@@ -173,6 +173,16 @@ pub trait FusedOps: Backend {
         act: GluActivation,
     ) -> FloatTensor<Self>;
 
+    /// Warms L2 with the first `used` of `a`, `b`, `c`, `d` (contiguous 16-bit weights a later
+    /// kernel reads) and returns `a`; a hint that changes no value.
+    fn prefetch_l2(
+        a: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        c: FloatTensor<Self>,
+        d: FloatTensor<Self>,
+        used: usize,
+    ) -> FloatTensor<Self>;
+
     /// Attention over every key: `q` `[B, Tq, H, hd]`, `k`/`v` `[B, Tk, KV, hd]`, scale
     /// `hd^-0.5` → `[B, Tq, H, hd]`.
     fn attention(

@@ -32,6 +32,16 @@ pub enum QkvWeights {
     Packed(Linear),
 }
 
+impl QkvWeights {
+    /// The weight tensors one forward reads, in order (one packed, or Q, K and V).
+    pub fn weights(&self) -> Vec<Tensor<2>> {
+        match self {
+            Self::Separate(s) => vec![s.q.weight.val(), s.k.weight.val(), s.v.weight.val()],
+            Self::Packed(l) => vec![l.weight.val()],
+        }
+    }
+}
+
 /// Concatenates linears along their output columns; a missing bias becomes zeros when another
 /// one has a bias.
 fn pack(linears: &[&Linear]) -> Linear {
@@ -222,6 +232,16 @@ pub enum GateUpWeights {
     Separate(SeparateGateUp),
     /// One `d_in → 2·M` projection, columns `[gate | up]`.
     Packed(Linear),
+}
+
+impl GateUpWeights {
+    /// The weight tensors one forward reads, in order (one packed, or gate then up).
+    pub fn weights(&self) -> Vec<Tensor<2>> {
+        match self {
+            Self::Separate(s) => vec![s.gate.weight.val(), s.up.weight.val()],
+            Self::Packed(l) => vec![l.weight.val()],
+        }
+    }
 }
 
 /// Fused gate/up with the activation: `act(gate(h)) · up(h)` — one matmul and one elementwise

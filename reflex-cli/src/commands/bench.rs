@@ -291,6 +291,9 @@ pub struct BenchReport {
     pub gemm_glu: bool,
     /// The GEMM planner's CTAs per multiprocessor (`--gemm-ctas-per-sm`).
     pub gemm_ctas_per_sm: usize,
+    /// What the loop warmed in L2 after each QKV projection (`--l2-prefetch`): `Off`,
+    /// `Attention` or `Layer`.
+    pub l2_prefetch: String,
 }
 
 /// `--attn-partials`.
@@ -573,6 +576,7 @@ fn go<M: StreamingModel + 'static>(
         gemm_cluster_reduce: reflex_kernels::gemm_cluster_reduce(),
         gemm_glu: reflex_kernels::gemm_glu(),
         gemm_ctas_per_sm: reflex_kernels::gemm_ctas_per_sm(),
+        l2_prefetch: format!("{:?}", reflex_kernels::l2_prefetch()),
     })
 }
 

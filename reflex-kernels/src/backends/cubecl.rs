@@ -21,7 +21,7 @@ use crate::kernels::norm::{
     LayerNormRows, MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, ResidualRowNorm, RowNorm,
 };
 use crate::kernels::{
-    attention_tc, elementwise, gemm_tc, gemv, merge, pick_vector, poison, precompiled,
+    attention_tc, elementwise, gemm_tc, gemv, merge, pick_vector, poison, precompiled, prefetch_l2,
 };
 use crate::ops::FusedOps;
 use crate::tc_plan::TcAttentionPlan;
@@ -310,6 +310,17 @@ impl FusedOps for CubeBackend {
         act: GluActivation,
     ) -> FloatTensor<Self> {
         linear_with(x, w, None, false, Some(act))
+    }
+
+    fn prefetch_l2(
+        a: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        c: FloatTensor<Self>,
+        d: FloatTensor<Self>,
+        used: usize,
+    ) -> FloatTensor<Self> {
+        prefetch_l2([a.clone(), b, c, d], used);
+        a
     }
 
     fn attention(
@@ -664,6 +675,25 @@ fn linear_with(
         workspace.map(|ws| ws.handle),
     );
     out
+}
+
+/// The L2 prefetch of the first `used` tensors. A tensor that is not one contiguous, 16-byte
+/// aligned range of whole 16-byte units is left out (a hint: nothing is copied for it).
+fn prefetch_l2(ts: [CubeTensor; prefetch_l2::PREFETCH_RANGES], used: usize) {
+    let client = ts[0].client.clone();
+    let fits = |t: &CubeTensor| {
+        let bytes = t.meta.shape().num_elements() * t.dtype.size();
+        let aligned = t.handle.offset_start.unwrap_or(0).is_multiple_of(16);
+        (t.is_contiguous() && aligned && bytes.is_multiple_of(16)).then_some(bytes)
+    };
+    let mut bytes = [0usize; prefetch_l2::PREFETCH_RANGES];
+    for (i, t) in ts.iter().enumerate().take(used) {
+        bytes[i] = fits(t).unwrap_or(0);
+    }
+    let Some(plan) = prefetch_l2::PrefetchPlan::new(bytes) else {
+        return;
+    };
+    prefetch_l2::launch_prefetch_l2(&client, &plan, ts.map(|t| t.handle));
 }
 
 fn modulation(cond: CubeTensor, weight: CubeTensor, bias: Option<CubeTensor>) -> CubeTensor {

@@ -1,6 +1,6 @@
 //! Writes the hand-written CUDA texts (`src/kernels/*_tc.cu`) with the `#define`s of the plans
 //! the models run (Pi0's expert and prefix GEMMs, the loop's attention at N = 1 and N = 10 with
-//! each variant, SigLIP's double-buffered in f16), one `.cu` file per case, for `bench/gpu/check_cuda.py` to
+//! each variant, SigLIP's double-buffered in f16, the loop's L2 prefetch), one `.cu` file per case, for `bench/gpu/check_cuda.py` to
 //! compile with NVRTC and ptxas where there is no GPU. Needs no `cuda` feature: the plans are
 //! pure bookkeeping. Built with it, it also writes cubecl kernels' CUDA C++ (`cubecl_*.cu`, made
 //! without a device: `kernels::merge::cuda_sources`).
@@ -10,6 +10,7 @@
 use std::path::PathBuf;
 
 use reflex_kernels::GluActivation;
+use reflex_kernels::kernels::prefetch_l2::PrefetchPlan;
 use reflex_kernels::tc_plan::{
     ATTN_CTAS_PER_SM, ATTN_MIN_KEYS_PER_SPLIT, TcAttentionPlan, TcGemmPlan,
 };
@@ -115,6 +116,10 @@ fn main() {
         "attention_siglip_f16".into(),
         siglip.defines() + COMMON + ATTENTION,
     ));
+    // The loop's L2 prefetch after a QKV projection: o_proj, gate/up, down, the next QKV.
+    let prefetch = PrefetchPlan::new([4_194_304, 16_777_216, 8_388_608, 5_242_880])
+        .expect("the expert layer's prefetch plan");
+    cases.push(("prefetch_l2_expert".into(), prefetch.source()));
     // Built with `cuda`: the cubecl kernels' CUDA C++ too, as cubecl makes it for an sm_90
     // device (they include CUDA's headers: check_cuda.py --cubecl).
     #[cfg(feature = "cuda")]

@@ -9,7 +9,7 @@
 //!
 //! Usage: `kernel-selftest [--seed N] [--json PATH] [--quick] [--only GROUP[,GROUP…]] [--dtype f32|bf16]
 //! [--device cuda|cpu]` (groups: rms_norm, adaptive, layer_norm, glu, activation, residual, rope,
-//! merge, attention, packed, gemm; `--quick` drops the largest shapes; `--device cpu`, with the
+//! merge, attention, packed, gemm, prefetch; `--quick` drops the largest shapes; `--device cpu`, with the
 //! `cubecl-cpu` feature, runs everything on cubecl's CPU runtime through burn's cubecl backend)
 
 mod shared;
@@ -957,6 +957,49 @@ impl Suite {
         }
     }
 
+    /// [`reflex_kernels::prefetch_l2`] changes nothing: the expert's QKV projection gives the
+    /// same bits after its weight (and four more tensors: two launches, one of them a strided
+    /// view, which is skipped) was prefetched, and the prefetched tensors read back unchanged.
+    fn prefetch(&mut self, dtype: DType) {
+        let dev = self.device.clone();
+        let qkv = (HEADS + 2 * KV_HEADS) * HEAD_DIM;
+        let (x, _) = normal(&mut self.rng, [DYN, EXPERT], 1.0, &dev, dtype);
+        let (lin, wv) = self.linear(EXPERT, qkv, dtype);
+        let (o, ov) = normal(&mut self.rng, [HEADS * HEAD_DIM, EXPERT], 0.03, &dev, dtype);
+        let (gu, _) = normal(&mut self.rng, [EXPERT, 2 * EXPERT_MLP], 0.03, &dev, dtype);
+        let (down, _) = normal(&mut self.rng, [EXPERT_MLP, EXPERT], 0.03, &dev, dtype);
+        let before = host(reflex_kernels::linear(&lin, x.clone()));
+        reflex_kernels::prefetch_l2(&[
+            lin.weight.val(),
+            o.clone(),
+            gu.clone(),
+            down,
+            gu.narrow(1, 8, EXPERT_MLP),
+        ]);
+        let after = host(reflex_kernels::linear(&lin, x));
+        self.record_tol(
+            "prefetch_l2",
+            "qkv GEMM bits after a prefetch".into(),
+            dtype,
+            &after,
+            &before,
+            &before,
+            f64::MIN_POSITIVE,
+        );
+        let mut got = host(lin.weight.val());
+        got.extend(host(o));
+        let want = [widen(&wv), widen(&ov)].concat();
+        self.record_tol(
+            "prefetch_l2",
+            "prefetched tensors unchanged".into(),
+            dtype,
+            &got,
+            &want,
+            &want,
+            f64::MIN_POSITIVE,
+        );
+    }
+
     fn linear(&mut self, d_in: usize, d_out: usize, dtype: DType) -> (Linear, Vec<f32>) {
         let (w, wv) = normal(
             &mut self.rng,
@@ -1256,7 +1299,7 @@ fn main() {
         quick,
     };
     type Group = fn(&mut Suite, DType);
-    let groups: [(&'static str, Group); 11] = [
+    let groups: [(&'static str, Group); 12] = [
         ("rms_norm", Suite::rms_norm),
         ("adaptive", Suite::adaptive),
         ("layer_norm", Suite::layer_norm),
@@ -1268,6 +1311,7 @@ fn main() {
         ("attention", Suite::attention),
         ("packed", Suite::packed),
         ("gemm", Suite::gemm),
+        ("prefetch", Suite::prefetch),
     ];
     for dtype in dtypes {
         println!("== {} ==", shared::dtype_name(dtype));

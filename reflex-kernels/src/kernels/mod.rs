@@ -19,6 +19,7 @@ pub mod norm;
 pub(crate) mod offline;
 pub mod poison;
 pub mod precompiled;
+pub mod prefetch_l2;
 
 /// The largest vector width `v ∈ {8, 4, 2, 1}` with `v · elem_bytes ≤ 16` that divides every
 /// value of `multiples_of` (sizes and strides in elements, byte offsets divided by the element

@@ -10,7 +10,8 @@
 use burn::nn::{Embedding, Linear};
 use burn::prelude::*;
 use reflex_kernels::{
-    GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, gated_residual, linear,
+    GateUpWeights, L2Prefetch, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, gated_residual,
+    linear,
 };
 use reflex_norm::{AdaptiveRmsNorm, AdaptiveRmsNormConfig, RmsNorm, RmsNormConfig};
 
@@ -422,6 +423,16 @@ impl AttentionProj {
         )
     }
 
+    /// The weight tensors [`AttentionProj::qkv`] reads: the packed one, or Q, K and V.
+    pub fn qkv_weights(&self) -> Vec<Tensor<2>> {
+        match &self.packed_qkv {
+            Some(p) => p.weights.weights(),
+            None => [&self.q_proj, &self.k_proj, &self.v_proj]
+                .map(|l| l.weight.val())
+                .into(),
+        }
+    }
+
     /// Merges heads and applies the output projection.
     ///
     /// # Shapes
@@ -600,6 +611,23 @@ impl DecoderLayer {
     pub fn project(&self, h: Tensor<2>, gate: Option<Tensor<2>>) -> Projected {
         let (q, k, v) = self.self_attn.qkv::<2, 3>(h);
         Projected { q, k, v, gate }
+    }
+
+    /// The weights `mode` warms in L2 after this layer's QKV projection
+    /// ([`reflex_kernels::prefetch_l2`]), in the order a step reads them: the output
+    /// projection, gate/up, down, then `next`'s QKV ([`L2Prefetch::weights`] of those four).
+    pub fn prefetch_after_qkv(
+        &self,
+        next: Option<&DecoderLayer>,
+        mode: L2Prefetch,
+    ) -> Vec<Tensor<2>> {
+        let groups = [
+            vec![self.self_attn.o_proj.weight.val()],
+            self.mlp.gate_up.weights.weights(),
+            vec![self.mlp.down_proj.weight.val()],
+            next.map(|n| n.self_attn.qkv_weights()).unwrap_or_default(),
+        ];
+        groups.into_iter().take(mode.weights()).flatten().collect()
     }
 
     /// The second half: output projection and (gated) residual, then norm, MLP and residual.
@@ -964,5 +992,43 @@ mod tests {
                 assert_eq!(bits(act(&m)), bits(default), "{model} {dtype:?}");
             }
         }
+    }
+
+    /// The prefetch list names the weights a step reads after the QKV projection, in order, and
+    /// each mode takes the first of them (CPU: Q/K/V and gate/up separate).
+    #[test]
+    fn prefetch_lists_the_weights_a_step_reads_next() {
+        let m = load("pi0", DType::F32);
+        let layers = &m.paligemma_with_expert.gemma_expert.layers;
+        let (l0, l1) = (&layers[0], &layers[1]);
+        let dims = |ts: Vec<Tensor<2>>| ts.iter().map(|t| t.dims()).collect::<Vec<_>>();
+        let w = |l: &Linear| l.weight.val().dims();
+        let o = w(&l0.self_attn.o_proj);
+        let gate_up = dims(l0.mlp.gate_up.weights.weights());
+        let down = w(&l0.mlp.down_proj);
+        let qkv1 = [
+            &l1.self_attn.q_proj,
+            &l1.self_attn.k_proj,
+            &l1.self_attn.v_proj,
+        ]
+        .map(w);
+        assert_eq!(gate_up.len(), 2);
+        assert!(dims(l0.prefetch_after_qkv(Some(l1), L2Prefetch::Off)).is_empty());
+        let mut want = vec![o];
+        want.extend(gate_up);
+        assert_eq!(
+            dims(l0.prefetch_after_qkv(Some(l1), L2Prefetch::Attention)),
+            want
+        );
+        want.push(down);
+        assert_eq!(dims(l0.prefetch_after_qkv(None, L2Prefetch::Layer)), want);
+        want.extend(qkv1);
+        assert_eq!(
+            dims(l0.prefetch_after_qkv(Some(l1), L2Prefetch::Layer)),
+            want
+        );
+        // Every tensor is one of the layer's own (the same values, not a copy).
+        let first = l0.prefetch_after_qkv(Some(l1), L2Prefetch::Layer).remove(0);
+        assert_eq!(bits(first), bits(l0.self_attn.o_proj.weight.val()));
     }
 }

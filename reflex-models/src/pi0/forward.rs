@@ -501,11 +501,16 @@ impl PiModel {
         // PI0.5: every norm's modulation at this `t`, made with the step's constants (the
         // stack's order: input and post-attention norm per layer, then the final norm).
         let m = |i: usize| c.modulations.get(i);
+        let prefetch = reflex_kernels::l2_prefetch();
         for (l, layer) in layers.iter().enumerate() {
             let p = match normed.take() {
                 Some((h, gate)) => layer.project(h, gate),
                 None => layer.pre_attention_modulated(&x, cond.as_ref(), m(2 * l))?,
             };
+            // The rest of the layer's weights (and the next layer's QKV; the last layer's is the
+            // first's, for the next step) start for L2 while the attention runs. A hint.
+            let next = layers.get(l + 1).or(layers.first());
+            reflex_kernels::prefetch_l2(&layer.prefetch_after_qkv(next, prefetch));
             let a = attend.attend_unrotated(l, p.q, p.k, p.v, cos, sin)?;
             let next = layers
                 .get(l + 1)

@@ -238,12 +238,17 @@ impl SmolVlaModel {
         })?;
         let (heads, hd) = (self.arch.expert.num_heads, self.arch.expert.head_dim);
         let expert = &self.vlm_with_expert.lm_expert;
+        let prefetch = reflex_kernels::l2_prefetch();
         for (l, (layer, kind)) in expert
             .layers
             .iter()
             .zip(&self.arch.expert_layers)
             .enumerate()
         {
+            // The layer's weights after its Q/K/V (and the next layer's Q/K/V) start for L2
+            // while this layer projects and attends. A hint.
+            let next = expert.layers.get(l + 1).or(expert.layers.first());
+            reflex_kernels::prefetch_l2(&layer.prefetch_after_qkv(next, prefetch));
             let a = match kind {
                 ExpertLayerKind::SelfAttn => {
                     let p = layer.pre_attention(&x, None)?;

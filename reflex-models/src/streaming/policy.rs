@@ -926,6 +926,20 @@ fn expert_mask<M: StreamingModel>(
     Ok(Mask::build(HistoryPolicy::FrameLocal, queries, &keys))
 }
 
+/// Warms L2 with the merged keys and values of the layer after `layer` (the first layer after
+/// the last: the next step's), which its attention reads next ([`reflex_kernels::prefetch_l2`];
+/// a hint). Their `D` rows are stale until that layer writes them, which the hint cannot change.
+fn prefetch_next_kv(cache: &KvCache, layer: usize) -> Result<(), reflex_cache::CacheError> {
+    let next = (layer + 1) % cache.layout().layers();
+    let (k, v) = cache.merged_kv(next)?;
+    let flat = |t: Tensor<3>| {
+        let [rows, heads, hd] = t.dims();
+        t.reshape([rows, heads * hd])
+    };
+    reflex_kernels::prefetch_l2(&[flat(k), flat(v)]);
+    Ok(())
+}
+
 /// The [`SuffixAttention`] of the streaming cache: writes the expert's rotated K/V into `D`'s
 /// rows after the head rows (unless `write` is off: NaiveCache's later steps), then attends the
 /// merged active rows. The state lock is held only for the write and for taking the views. With
@@ -962,6 +976,9 @@ impl SuffixAttention for MergedAttention<'_> {
                 reflex_kernels::rope(q, cos, sin)?
             };
             let (mk, mv) = st.cache.merged_kv(layer)?;
+            if reflex_kernels::l2_prefetch().kv() {
+                prefetch_next_kv(&st.cache, layer)?;
+            }
             (q, mk, mv)
         };
         attend_rows(q, mk, mv, &self.mask)
