@@ -125,7 +125,10 @@ pub use norm::{
     residual_rms_norm, rms_norm,
 };
 pub use packed::{GateUpWeights, PackedGateUp, PackedQkv, QkvWeights, SeparateGateUp, SeparateQkv};
-pub use prefetch::{L2Prefetch, l2_prefetch, prefetch_l2, set_l2_prefetch};
+pub use prefetch::{
+    L2Prefetch, PREFETCH_CHUNK, PREFETCH_RANGES, PrefetchPlan, l2_prefetch, prefetch_l2,
+    set_l2_prefetch,
+};
 pub use profiler::{ProfilerRange, profiler_range};
 pub use residual::gated_residual;
 pub use rope::rope;

@@ -679,18 +679,18 @@ fn linear_with(
 
 /// The L2 prefetch of the first `used` tensors. A tensor that is not one contiguous, 16-byte
 /// aligned range of whole 16-byte units is left out (a hint: nothing is copied for it).
-fn prefetch_l2(ts: [CubeTensor; prefetch_l2::PREFETCH_RANGES], used: usize) {
+fn prefetch_l2(ts: [CubeTensor; crate::PREFETCH_RANGES], used: usize) {
     let client = ts[0].client.clone();
     let fits = |t: &CubeTensor| {
         let bytes = t.meta.shape().num_elements() * t.dtype.size();
         let aligned = t.handle.offset_start.unwrap_or(0).is_multiple_of(16);
         (t.is_contiguous() && aligned && bytes.is_multiple_of(16)).then_some(bytes)
     };
-    let mut bytes = [0usize; prefetch_l2::PREFETCH_RANGES];
+    let mut bytes = [0usize; crate::PREFETCH_RANGES];
     for (i, t) in ts.iter().enumerate().take(used) {
         bytes[i] = fits(t).unwrap_or(0);
     }
-    let Some(plan) = prefetch_l2::PrefetchPlan::new(bytes) else {
+    let Some(plan) = crate::PrefetchPlan::new(bytes) else {
         return;
     };
     prefetch_l2::launch_prefetch_l2(&client, &plan, ts.map(|t| t.handle));

@@ -1,8 +1,8 @@
 //! Writes the hand-written CUDA texts (`src/kernels/*_tc.cu`) with the `#define`s of the plans
 //! the models run (Pi0's expert and prefix GEMMs, the loop's attention at N = 1 and N = 10 with
-//! each variant, SigLIP's double-buffered in f16, the loop's L2 prefetch), one `.cu` file per case, for `bench/gpu/check_cuda.py` to
-//! compile with NVRTC and ptxas where there is no GPU. Needs no `cuda` feature: the plans are
-//! pure bookkeeping. Built with it, it also writes cubecl kernels' CUDA C++ (`cubecl_*.cu`, made
+//! each variant, SigLIP's double-buffered in f16, the loop's L2 prefetch), one `.cu` file per
+//! case, for `bench/gpu/check_cuda.py` to compile with NVRTC and ptxas where there is no GPU.
+//! Needs no `cuda` feature: the plans are pure bookkeeping. Built with it, it also writes cubecl kernels' CUDA C++ (`cubecl_*.cu`, made
 //! without a device: `kernels::merge::cuda_sources`).
 //!
 //! Usage: `cuda-texts DIR`
@@ -10,7 +10,7 @@
 use std::path::PathBuf;
 
 use reflex_kernels::GluActivation;
-use reflex_kernels::kernels::prefetch_l2::PrefetchPlan;
+use reflex_kernels::PrefetchPlan;
 use reflex_kernels::tc_plan::{
     ATTN_CTAS_PER_SM, ATTN_MIN_KEYS_PER_SPLIT, TcAttentionPlan, TcGemmPlan,
 };
@@ -18,6 +18,7 @@ use reflex_kernels::tc_plan::{
 const COMMON: &str = include_str!("../kernels/tc_common.cuh");
 const GEMM: &str = include_str!("../kernels/gemm_tc.cu");
 const ATTENTION: &str = include_str!("../kernels/attention_tc.cu");
+const PREFETCH: &str = include_str!("../kernels/prefetch_l2.cu");
 /// An H100's multiprocessors: the plans' splits depend on it, the texts' validity does not.
 const SMS: usize = 132;
 
@@ -119,7 +120,7 @@ fn main() {
     // The loop's L2 prefetch after a QKV projection: o_proj, gate/up, down, the next QKV.
     let prefetch = PrefetchPlan::new([4_194_304, 16_777_216, 8_388_608, 5_242_880])
         .expect("the expert layer's prefetch plan");
-    cases.push(("prefetch_l2_expert".into(), prefetch.source()));
+    cases.push(("prefetch_l2_expert".into(), prefetch.defines() + PREFETCH));
     // Built with `cuda`: the cubecl kernels' CUDA C++ too, as cubecl makes it for an sm_90
     // device (they include CUDA's headers: check_cuda.py --cubecl).
     #[cfg(feature = "cuda")]
