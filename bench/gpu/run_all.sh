@@ -38,8 +38,8 @@
 #                     pi0_n1_mk16 (N=1 with attention key splits of at least 32 / 16 keys), pi0_n1_cupti
 #                     (N=1 with CUPTI left attached after the cuBLASLt stream probe), pi0_n1_lt1 /
 #                     pi0_lt1 (every projection on cuBLASLt, the expert's 50-51 rows included),
-#                     pi0_n1_pfoff / pi0_pfoff / pi05_pfoff / smolvla_pfoff (no L2 prefetch in the
-#                     loop), pi0_n1_pfattn (only o_proj and gate/up prefetched), pi0_pfkv (N=10
+#                     pi0_n1_pf / pi0_pf / pi05_pf / smolvla_pf (the loop's L2 prefetch of each
+#                     layer's weights, default off), pi0_n1_pfattn (only o_proj and gate/up prefetched), pi0_pfkv (N=10
 #                     with the next layer's merged K/V prefetched too),
 #                     pi0_n1_sb / pi0_sb (the previous attention kernel: single-buffered, f32
 #                     partials), pi0_p32 (N=10, double-buffered with f32 partials)
@@ -50,7 +50,7 @@
 #   LEROBOT_COMPILE_S=240   the compile stage's limit; it runs only if this many seconds (+30) are
 #                           left of the budget; 0 turns it off
 #   PROFILE_RUNS="pi0_n1 pi0"  T_PROFILE=240   the profile and trace stages (runs as in REFLEX_RUNS,
-#                     short; also pi0_sb pi0_n1_sb pi0_n1_pfoff pi0_pfoff)
+#                     short; also pi0_sb pi0_n1_sb pi0_n1_pf pi0_pf)
 #   T_SELFTEST_FULL=180   reflex selftest of full-size PI0 (the selftest stage)
 #   T_SELFTEST=120   reflex selftest of the tiny models (the selftest stage)
 #   SELFTEST_ARGS=""   extra flags for both selftests, e.g. "--dtypes bf16" (on an H200,
@@ -295,16 +295,17 @@ stage_reflex() {
             pi0_n1_cl2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster --gemm-glu fused --gemm-ctas-per-sm 2" ;;
             pi0_glu) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --gemm-reduce cluster --gemm-glu fused" ;;
             pi0_mk320) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 320" ;;
-            # pi0_n1 / pi0 / pi05 / smolvla with no L2 prefetch in the loop (default: after
-            # each QKV projection, the rest of the layer and the next QKV), and pi0_n1 warming
-            # only the output projection and gate/up: the prefetch's A/B.
-            pi0_n1_pfoff) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch off" ;;
+            # pi0_n1 / pi0 / pi05 / smolvla with the L2 prefetch in the loop (after each QKV
+            # projection, the rest of the layer and the next QKV; default off), pi0_n1 warming
+            # only the output projection and gate/up, pi0 with the next layer's K/V too: the
+            # prefetch's A/B.
+            pi0_n1_pf) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
             pi0_n1_pfattn) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch attention" ;;
             pi0_pfkv) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer-kv" ;;
-            pi0_pfoff) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch off" ;;
-            pi05_pfoff) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --l2-prefetch off" ;;
-            smolvla_pfoff) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --l2-prefetch off" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32 pi0_n1_cl pi0_n1_glu pi0_n1_cl2 pi0_glu pi0_mk320 pi0_n1_pfoff pi0_n1_pfattn pi0_pfoff pi05_pfoff smolvla_pfoff pi0_pfkv)"; continue ;;
+            pi0_pf) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer" ;;
+            pi05_pf) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
+            smolvla_pf) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32 pi0_n1_cl pi0_n1_glu pi0_n1_cl2 pi0_glu pi0_mk320 pi0_n1_pf pi0_n1_pfattn pi0_pf pi05_pf smolvla_pf pi0_pfkv)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi
@@ -348,8 +349,8 @@ short_run_args() {
         pi0_sb) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --attn-buffering single --attn-partials f32" ;;
         pi0_n1_sb) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --attn-buffering single --attn-partials f32" ;;
         pi0_n1_glu) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --gemm-reduce cluster --gemm-glu fused" ;;
-        pi0_n1_pfoff) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --l2-prefetch off" ;;
-        pi0_pfoff) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --l2-prefetch off" ;;
+        pi0_n1_pf) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --l2-prefetch layer" ;;
+        pi0_pf) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --l2-prefetch layer" ;;
         pi05) echo "--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         smolvla) echo "--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         *) return 1 ;;

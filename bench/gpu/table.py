@@ -60,12 +60,12 @@ WORKLOADS = [
     ("pi0_n1_cl2", "Pi0 N=1 (cluster + GLU, GEMM splits for 2 CTAs/SM)"),
     ("pi0_n10_glu", "Pi0 N=10 (cluster splits + GLU in the gate/up epilogue)"),
     ("pi0_n10_mk320", "Pi0 N=10 (attention splits of >= 320 keys)"),
-    ("pi0_n1_pfoff", "Pi0 N=1 (no L2 prefetch)"),
+    ("pi0_n1_pf", "Pi0 N=1 (L2 prefetch of the layer's weights)"),
     ("pi0_n1_pfattn", "Pi0 N=1 (L2 prefetch of o_proj and gate/up only)"),
-    ("pi0_n10_pfoff", "Pi0 N=10 (no L2 prefetch)"),
+    ("pi0_n10_pf", "Pi0 N=10 (L2 prefetch of the layer's weights)"),
     ("pi0_n10_pfkv", "Pi0 N=10 (L2 prefetch of the layer and the next layer's K/V)"),
-    ("pi05_n1_pfoff", "Pi0.5 N=1 (no L2 prefetch)"),
-    ("smolvla_n1_pfoff", "SmolVLA N=1 (no L2 prefetch)"),
+    ("pi05_n1_pf", "Pi0.5 N=1 (L2 prefetch of the layer's weights)"),
+    ("smolvla_n1_pf", "SmolVLA N=1 (L2 prefetch of the layer's weights)"),
 ]
 MAIN = ("pi0_n1", "pi0_n10", "pi05_n1", "smolvla_n1")
 REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, for the notes)
@@ -90,18 +90,18 @@ REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, fo
     "pi0_n1_cl2": "pi0_n1_cl2",
     "pi0_glu": "pi0_n10_glu",
     "pi0_mk320": "pi0_n10_mk320",
-    "pi0_n1_pfoff": "pi0_n1_pfoff",
+    "pi0_n1_pf": "pi0_n1_pf",
     "pi0_n1_pfattn": "pi0_n1_pfattn",
-    "pi0_pfoff": "pi0_n10_pfoff",
+    "pi0_pf": "pi0_n10_pf",
     "pi0_pfkv": "pi0_n10_pfkv",
-    "pi05_pfoff": "pi05_n1_pfoff",
-    "smolvla_pfoff": "smolvla_n1_pfoff",
+    "pi05_pf": "pi05_n1_pf",
+    "smolvla_pf": "smolvla_n1_pf",
 }
 OPTIONAL_RUNS = ("pi0_n1", "pi0_f32", "pi0_nocapture", "pi0_n1_nocublas", "pi0_nocublas",
                  "pi0_n1_cupti", "pi0_n1_mk32", "pi0_n1_mk16", "pi0_n1_lt1", "pi0_lt1",
                  "pi0_n1_sb", "pi0_sb", "pi0_p32", "pi0_n1_cl", "pi0_n1_glu", "pi0_n1_cl2",
-                 "pi0_glu", "pi0_mk320", "pi0_n1_pfoff", "pi0_n1_pfattn", "pi0_pfoff",
-                 "pi05_pfoff", "smolvla_pfoff", "pi0_pfkv")
+                 "pi0_glu", "pi0_mk320", "pi0_n1_pf", "pi0_n1_pfattn", "pi0_pf",
+                 "pi05_pf", "smolvla_pf", "pi0_pfkv")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ pub struct GemmArgs {
     /// What the denoising loop warms in L2 after each layer's QKV projection: `layer` (the
     /// output projection, gate/up, down and the next layer's QKV), `attention` (the output
     /// projection and gate/up), `layer-kv` (`layer` and the next layer's merged keys and values)
-    /// or `off`. Default: the library's (`reflex_kernels::l2_prefetch`).
+    /// or `off`. Default: the library's (`reflex_kernels::l2_prefetch`, off).
     /// An A/B knob; results do not depend on it.
     #[arg(long, value_enum)]
     pub l2_prefetch: Option<L2PrefetchArg>,

@@ -4,7 +4,8 @@
 //! bound by how fast they pull the weights from HBM, and with a few rows each they keep too few
 //! bytes in flight to reach the bandwidth. One launch of prefetches ahead of them (after the
 //! layer's QKV projection, while attention runs) starts the HBM reads early; the GEMMs then find
-//! the weights in L2. A hint only: no value read or written by any kernel changes.
+//! the weights in L2. A hint only: no value read or written by any kernel changes. Off by default
+//! until it has been measured on a GPU (built 2026-12-22; no device call of that session ran).
 
 use core::sync::atomic::{AtomicU8, Ordering};
 
@@ -14,11 +15,11 @@ use burn::prelude::*;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum L2Prefetch {
     /// Nothing: every GEMM reads its weights from HBM when it runs.
+    #[default]
     Off,
     /// The layer's output projection and gate/up weights (read after the attention).
     Attention,
     /// The rest of the layer (output projection, gate/up, down) and the next layer's QKV.
-    #[default]
     Layer,
     /// [`L2Prefetch::Layer`], and the next layer's merged keys and values once this layer's
     /// attention has its own (the streaming cache's loop; the long window's attention reads
@@ -43,9 +44,9 @@ impl L2Prefetch {
     }
 }
 
-static MODE: AtomicU8 = AtomicU8::new(2);
+static MODE: AtomicU8 = AtomicU8::new(0);
 
-/// Sets what the models' denoising loops prefetch (default [`L2Prefetch::Layer`]): the A/B knob
+/// Sets what the models' denoising loops prefetch (default [`L2Prefetch::Off`]): the A/B knob
 /// (`reflex bench --l2-prefetch`). Results do not depend on it.
 pub fn set_l2_prefetch(mode: L2Prefetch) {
     let v = match mode {
@@ -60,10 +61,10 @@ pub fn set_l2_prefetch(mode: L2Prefetch) {
 /// The prefetch mode (see [`set_l2_prefetch`]).
 pub fn l2_prefetch() -> L2Prefetch {
     match MODE.load(Ordering::Relaxed) {
-        0 => L2Prefetch::Off,
         1 => L2Prefetch::Attention,
+        2 => L2Prefetch::Layer,
         3 => L2Prefetch::LayerKv,
-        _ => L2Prefetch::Layer,
+        _ => L2Prefetch::Off,
     }
 }
 
@@ -164,7 +165,7 @@ mod tests {
             assert_eq!(mode.kv(), mode == L2Prefetch::LayerKv);
         }
         set_l2_prefetch(L2Prefetch::default());
-        assert_eq!(l2_prefetch(), L2Prefetch::Layer);
+        assert_eq!(l2_prefetch(), L2Prefetch::Off);
     }
 
     #[test]
