@@ -266,7 +266,7 @@ pub(crate) fn contiguous_mask<const R: usize>(m: Tensor<R, Bool>) -> Tensor<R, B
 
 /// [`crate::prefetch_l2`]'s launch: up to four tensors of one cubecl device.
 pub(crate) fn prefetch_l2(ts: &[Tensor<2>]) {
-    let n = ts.len().min(4);
+    let n = ts.len().min(crate::PREFETCH_RANGES);
     let pick = |i: usize| ts[i.min(n - 1)].clone().into_dispatch();
     let _ = <Dispatch as FusedOps>::prefetch_l2(pick(0), pick(1), pick(2), pick(3), n);
 }

@@ -13,6 +13,7 @@ use burn::prelude::*;
 
 /// What the denoising loop warms in L2 after each layer's QKV projection.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[repr(u8)]
 pub enum L2Prefetch {
     /// Nothing: every GEMM reads its weights from HBM when it runs.
     #[default]
@@ -49,23 +50,20 @@ static MODE: AtomicU8 = AtomicU8::new(0);
 /// Sets what the models' denoising loops prefetch (default [`L2Prefetch::Off`]): the A/B knob
 /// (`reflex bench --l2-prefetch`). Results do not depend on it.
 pub fn set_l2_prefetch(mode: L2Prefetch) {
-    let v = match mode {
-        L2Prefetch::Off => 0,
-        L2Prefetch::Attention => 1,
-        L2Prefetch::Layer => 2,
-        L2Prefetch::LayerKv => 3,
-    };
-    MODE.store(v, Ordering::Relaxed);
+    MODE.store(mode as u8, Ordering::Relaxed);
 }
 
 /// The prefetch mode (see [`set_l2_prefetch`]).
 pub fn l2_prefetch() -> L2Prefetch {
-    match MODE.load(Ordering::Relaxed) {
-        1 => L2Prefetch::Attention,
-        2 => L2Prefetch::Layer,
-        3 => L2Prefetch::LayerKv,
-        _ => L2Prefetch::Off,
-    }
+    [
+        L2Prefetch::Off,
+        L2Prefetch::Attention,
+        L2Prefetch::Layer,
+        L2Prefetch::LayerKv,
+    ]
+    .into_iter()
+    .find(|&m| m as u8 == MODE.load(Ordering::Relaxed))
+    .unwrap_or_default()
 }
 
 /// Warms L2 with `weights` (one launch per four), on CUDA with fused kernels on; elsewhere

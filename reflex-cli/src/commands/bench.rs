@@ -292,7 +292,7 @@ pub struct BenchReport {
     /// The GEMM planner's CTAs per multiprocessor (`--gemm-ctas-per-sm`).
     pub gemm_ctas_per_sm: usize,
     /// What the loop warmed in L2 after each QKV projection (`--l2-prefetch`): `Off`,
-    /// `Attention` or `Layer`.
+    /// `Attention`, `Layer` or `LayerKv`.
     pub l2_prefetch: String,
 }
 

@@ -2,8 +2,8 @@
 //! the models run (Pi0's expert and prefix GEMMs, the loop's attention at N = 1 and N = 10 with
 //! each variant, SigLIP's double-buffered in f16, the loop's L2 prefetch), one `.cu` file per
 //! case, for `bench/gpu/check_cuda.py` to compile with NVRTC and ptxas where there is no GPU.
-//! Needs no `cuda` feature: the plans are pure bookkeeping. Built with it, it also writes cubecl kernels' CUDA C++ (`cubecl_*.cu`, made
-//! without a device: `kernels::merge::cuda_sources`).
+//! Needs no `cuda` feature: the plans are pure bookkeeping. Built with it, it also writes cubecl
+//! kernels' CUDA C++ (`cubecl_*.cu`, made without a device: `kernels::merge::cuda_sources`).
 //!
 //! Usage: `cuda-texts DIR`
 

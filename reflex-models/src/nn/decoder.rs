@@ -621,13 +621,19 @@ impl DecoderLayer {
         next: Option<&DecoderLayer>,
         mode: L2Prefetch,
     ) -> Vec<Tensor<2>> {
-        let groups = [
-            vec![self.self_attn.o_proj.weight.val()],
-            self.mlp.gate_up.weights.weights(),
-            vec![self.mlp.down_proj.weight.val()],
-            next.map(|n| n.self_attn.qkv_weights()).unwrap_or_default(),
+        // Made only for the modes that take them: with the prefetch off, the step's hot path
+        // clones no tensor and allocates nothing here.
+        let groups: [&dyn Fn() -> Vec<Tensor<2>>; 4] = [
+            &|| vec![self.self_attn.o_proj.weight.val()],
+            &|| self.mlp.gate_up.weights.weights(),
+            &|| vec![self.mlp.down_proj.weight.val()],
+            &|| next.map(|n| n.self_attn.qkv_weights()).unwrap_or_default(),
         ];
-        groups.into_iter().take(mode.weights()).flatten().collect()
+        groups
+            .iter()
+            .take(mode.weights())
+            .flat_map(|g| g())
+            .collect()
     }
 
     /// The second half: output projection and (gated) residual, then norm, MLP and residual.
