@@ -40,7 +40,8 @@
 #                     pi0_lt1 (every projection on cuBLASLt, the expert's 50-51 rows included),
 #                     pi0_n1_pf / pi0_pf / pi05_pf / smolvla_pf (the loop's L2 prefetch of each
 #                     layer's weights, default off), pi0_n1_pfattn (only o_proj and gate/up prefetched), pi0_pfkv (N=10
-#                     with the next layer's merged K/V prefetched too),
+#                     with the next layer's merged K/V prefetched too), pi0_n1_g2 / pi0_n1_g4 (the GEMM
+#                     planner aiming at 2 / 4 CTAs per SM), pi0_n1_pfg2 (2 CTAs per SM and the prefetch),
 #                     pi0_n1_sb / pi0_sb (the previous attention kernel: single-buffered, f32
 #                     partials), pi0_p32 (N=10, double-buffered with f32 partials)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
@@ -302,10 +303,17 @@ stage_reflex() {
             pi0_n1_pf) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
             pi0_n1_pfattn) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch attention" ;;
             pi0_pfkv) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer-kv" ;;
+            # pi0_n1 with the GEMM's split planner aiming at 2 / 4 CTAs per SM (default 1) and the
+            # reduce kernel: more K splits, so more weight bytes in flight per SM (gate/up splits
+            # in 2 / 4, down in 16), for one more reduce launch (gate/up); pi0_n1_pfg2 adds the
+            # prefetch.
+            pi0_n1_g2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2" ;;
+            pi0_n1_g4) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 4" ;;
+            pi0_n1_pfg2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2 --l2-prefetch layer" ;;
             pi0_pf) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer" ;;
             pi05_pf) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
             smolvla_pf) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32 pi0_n1_cl pi0_n1_glu pi0_n1_cl2 pi0_glu pi0_mk320 pi0_n1_pf pi0_n1_pfattn pi0_pf pi05_pf smolvla_pf pi0_pfkv)"; continue ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32 pi0_n1_cl pi0_n1_glu pi0_n1_cl2 pi0_glu pi0_mk320 pi0_n1_pf pi0_n1_pfattn pi0_pf pi05_pf smolvla_pf pi0_pfkv pi0_n1_g2 pi0_n1_g4 pi0_n1_pfg2)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi

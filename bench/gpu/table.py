@@ -66,6 +66,9 @@ WORKLOADS = [
     ("pi0_n10_pfkv", "Pi0 N=10 (L2 prefetch of the layer and the next layer's K/V)"),
     ("pi05_n1_pf", "Pi0.5 N=1 (L2 prefetch of the layer's weights)"),
     ("smolvla_n1_pf", "SmolVLA N=1 (L2 prefetch of the layer's weights)"),
+    ("pi0_n1_g2", "Pi0 N=1 (GEMM splits for 2 CTAs/SM)"),
+    ("pi0_n1_g4", "Pi0 N=1 (GEMM splits for 4 CTAs/SM)"),
+    ("pi0_n1_pfg2", "Pi0 N=1 (GEMM splits for 2 CTAs/SM, L2 prefetch)"),
 ]
 MAIN = ("pi0_n1", "pi0_n10", "pi05_n1", "smolvla_n1")
 REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, for the notes)
@@ -96,12 +99,16 @@ REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, fo
     "pi0_pfkv": "pi0_n10_pfkv",
     "pi05_pf": "pi05_n1_pf",
     "smolvla_pf": "smolvla_n1_pf",
+    "pi0_n1_g2": "pi0_n1_g2",
+    "pi0_n1_g4": "pi0_n1_g4",
+    "pi0_n1_pfg2": "pi0_n1_pfg2",
 }
 OPTIONAL_RUNS = ("pi0_n1", "pi0_f32", "pi0_nocapture", "pi0_n1_nocublas", "pi0_nocublas",
                  "pi0_n1_cupti", "pi0_n1_mk32", "pi0_n1_mk16", "pi0_n1_lt1", "pi0_lt1",
                  "pi0_n1_sb", "pi0_sb", "pi0_p32", "pi0_n1_cl", "pi0_n1_glu", "pi0_n1_cl2",
                  "pi0_glu", "pi0_mk320", "pi0_n1_pf", "pi0_n1_pfattn", "pi0_pf",
-                 "pi05_pf", "smolvla_pf", "pi0_pfkv")
+                 "pi05_pf", "smolvla_pf", "pi0_pfkv", "pi0_n1_g2", "pi0_n1_g4",
+                 "pi0_n1_pfg2")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -396,6 +403,8 @@ def build(files, status):
             gemm = f"GEMM: {rep['gemm']}" if rep.get("gemm") else ""
             if rep.get("l2_prefetch"):  # builds before the prefetch carry none
                 gemm += f"; L2 prefetch: {rep['l2_prefetch']}"
+            if rep.get("gemm_ctas_per_sm", 1) != 1:
+                gemm += f"; GEMM splits for {rep['gemm_ctas_per_sm']} CTAs/SM"
             table[wid].extend(reflex_rows(run, rep, mem, gemm))
         else:
             if run in OPTIONAL_RUNS and step not in status and fname not in files:
