@@ -42,6 +42,8 @@
 #                     layer's weights, default off), pi0_n1_pfattn (only o_proj and gate/up prefetched), pi0_pfkv (N=10
 #                     with the next layer's merged K/V prefetched too), pi0_n1_g2 / pi0_n1_g4 (the GEMM
 #                     planner aiming at 2 / 4 CTAs per SM), pi0_n1_pfg2 (2 CTAs per SM and the prefetch),
+#                     pi0_n1_glu1 (the GLU in gate/up's epilogue, no cluster), pi0_n1_r65 (cuBLASLt
+#                     from 65 rows: the row rule before 2026-12-22),
 #                     pi0_n1_sb / pi0_sb (the previous attention kernel: single-buffered, f32
 #                     partials), pi0_p32 (N=10, double-buffered with f32 partials)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
@@ -278,8 +280,10 @@ stage_reflex() {
             # with cuptiFinalize): the detach's A/B.
             pi0_n1_cupti) want=$T_PI0_N1; envs="REFLEX_CUPTI_FINALIZE=0"; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
             # pi0_n1 / pi0 with every projection on cuBLASLt, the expert's 50-51 rows included
-            # (default: from 65 rows): the row rule's A/B.
+            # (the default since 2026-12-22; these runs now repeat the default), and pi0_n1_r65
+            # with the earlier rule (cuBLASLt from 65 rows, the expert on the tensor-core GEMM).
             pi0_n1_lt1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 1" ;;
+            pi0_n1_r65) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 65" ;;
             pi0_lt1) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --cublaslt-min-rows 1" ;;
             # pi0_n1 / pi0 on the previous attention kernel (single-buffered, f32 split partials;
             # the default since 2026-12-14 is double-buffered with bf16 partials), and pi0 on the
@@ -309,11 +313,16 @@ stage_reflex() {
             # prefetch.
             pi0_n1_g2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2" ;;
             pi0_n1_g4) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 4" ;;
+            # pi0_n1 with only the GLU in gate/up's epilogue (gate/up has no split at 51 rows, so
+            # no cluster is needed): one GLU launch fewer per layer step. Since 2026-12-22 this
+            # also moves the expert's gate/up off cuBLASLt onto the tensor-core GEMM (the other
+            # projections stay on cuBLASLt), a combination not yet measured.
+            pi0_n1_glu1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-glu fused" ;;
             pi0_n1_pfg2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2 --l2-prefetch layer" ;;
             pi0_pf) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer" ;;
             pi05_pf) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
             smolvla_pf) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32 pi0_n1_cl pi0_n1_glu pi0_n1_cl2 pi0_glu pi0_mk320 pi0_n1_pf pi0_n1_pfattn pi0_pf pi05_pf smolvla_pf pi0_pfkv pi0_n1_g2 pi0_n1_g4 pi0_n1_pfg2)"; continue ;;
+            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32 pi0_n1_cl pi0_n1_glu pi0_n1_cl2 pi0_glu pi0_mk320 pi0_n1_pf pi0_n1_pfattn pi0_pf pi05_pf smolvla_pf pi0_pfkv pi0_n1_g2 pi0_n1_g4 pi0_n1_pfg2 pi0_n1_glu1 pi0_n1_r65)"; continue ;;
         esac
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi

@@ -67,15 +67,15 @@ pub(crate) fn kernels_label(device: &Device) -> &'static str {
     }
 }
 
-/// Which library ran the bf16/f16 projections so far: cuBLASLt (from `CUBLASLT_MIN_ROWS` rows;
-/// the tensor-core GEMM below), or `tensor-core` with the
+/// Which library ran the bf16/f16 projections so far: cuBLASLt (for every row by default, or
+/// from `--cublaslt-min-rows` rows with the tensor-core GEMM below), or `tensor-core` with the
 /// reason cuBLASLt did not run, or `untried` (no projection asked, e.g. on the CPU).
 pub(crate) fn gemm_library() -> String {
     match reflex_kernels::cublaslt_status() {
-        reflex_kernels::CublasStatus::Active => format!(
-            "cublaslt from {} rows, tensor-core below",
-            reflex_kernels::cublaslt_min_rows()
-        ),
+        reflex_kernels::CublasStatus::Active => match reflex_kernels::cublaslt_min_rows() {
+            1 => "cublaslt for every row".into(),
+            rows => format!("cublaslt from {rows} rows, tensor-core below"),
+        },
         reflex_kernels::CublasStatus::Off => "tensor-core (cuBLASLt off)".into(),
         reflex_kernels::CublasStatus::Untried => "untried".into(),
         reflex_kernels::CublasStatus::Failed(why) => format!("tensor-core (cuBLASLt: {why})"),

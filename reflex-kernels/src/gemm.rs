@@ -80,12 +80,18 @@ pub fn matmul(
 }
 
 /// Fewest rows [`linear`] hands to cuBLASLt by default (with [`crate::set_cublaslt`] on;
-/// [`crate::set_cublaslt_min_rows`] sets another). Below, the tensor-core GEMM's 64-row split-K
-/// tile runs the expert's 50-51 rows. The rule came from a loop that measured slower with
-/// cuBLASLt; that turned out to be CUPTI left attached after the stream probe, now detached. With
-/// it detached, cuBLASLt for every row measured 1.02× faster on the loop in one run (H100,
-/// bench/gpu/RESULTS.md §00000): too small to change the default on before a repeat.
-pub const CUBLASLT_MIN_ROWS: usize = 65;
+/// [`crate::set_cublaslt_min_rows`] sets another): 1, every projection, the expert's 50-51 rows
+/// included. Interleaved on one H100 (2026-12-22, bench/gpu/RESULTS.md §0000000000), Pi0 N=1's
+/// loop took 9.245 ms with cuBLASLt for every row against 9.454 ms with the tensor-core GEMM
+/// below 65 rows (two and three runs, 1.023×); stop 20 had measured 1.02× once. The tensor-core
+/// GEMM runs where cuBLASLt does not load, and takes the GLU epilogue ([`linear_glu`]).
+pub const CUBLASLT_MIN_ROWS: usize = 1;
+
+/// Most rows the GLU epilogue ([`linear_glu`]) takes even where cuBLASLt would run the
+/// projection: the tensor-core GEMM's skinny tile (the expert's 50-51 rows), where one launch
+/// and one `[M, 2·H]` round trip fewer paid (bench/gpu/RESULTS.md §0000000000). Wider gate/ups
+/// stay on cuBLASLt, which beats the tensor-core GEMM there.
+pub const GLU_EPILOGUE_MAX_ROWS: usize = 64;
 
 /// `lin.forward(x)`, the models' every projection.
 ///
@@ -120,10 +126,11 @@ pub fn linear<const R: usize>(lin: &Linear, x: Tensor<R>) -> Tensor<R> {
 
 /// `act(gate)·up` of a packed `[gate | up]` projection `lin` (`[K, 2·M]`, no bias) in one GEMM,
 /// the GLU in its epilogue, where that runs: CUDA with [`crate::set_gemm_glu`] on, the
-/// tensor-core GEMM (fewer rows than [`crate::cublaslt_min_rows`], or cuBLASLt off), `2·M` a
-/// multiple of 16, and a plan that needs no split workspace (no split, or
-/// [`crate::set_gemm_cluster_reduce`] on). `None` elsewhere: the caller runs [`linear`] then
-/// [`crate::glu`], which the fused path matches rounding for rounding.
+/// tensor-core GEMM (at most [`GLU_EPILOGUE_MAX_ROWS`] rows, whatever the cuBLASLt row rule, or
+/// any rows below [`crate::cublaslt_min_rows`] or with cuBLASLt off), `2·M` a multiple of 16, and
+/// a plan that needs no split workspace (no split, or [`crate::set_gemm_cluster_reduce`] on).
+/// `None` elsewhere: the caller runs [`linear`] then [`crate::glu`], which the fused path matches
+/// rounding for rounding.
 ///
 /// # Shapes
 /// - `x`: `[..., K]` → `[..., M]`
@@ -139,7 +146,9 @@ pub fn linear_glu<const R: usize>(
         let k = dims[R - 1];
         let rows = dims[..R - 1].iter().product::<usize>();
         let [_, n] = w.dims();
-        let cublas = crate::switch::cublaslt_enabled() && rows >= crate::cublaslt_min_rows();
+        let cublas = crate::switch::cublaslt_enabled()
+            && rows >= crate::cublaslt_min_rows()
+            && rows > GLU_EPILOGUE_MAX_ROWS;
         if crate::switch::gemm_glu()
             && !cublas
             && lin.bias.is_none()
@@ -201,6 +210,24 @@ fn tensor_core_fits<const R: usize>(
 mod tests {
     use super::*;
     use crate::test_util::{bits, devices, tensor};
+
+    #[test]
+    fn the_glu_epilogue_rows_are_one_skinny_tile() {
+        // The rule hands the epilogue exactly the rows one skinny tile covers: the expert's
+        // 50-51, never the prefix's wide gate/ups.
+        let skinny = crate::tc_plan::TcTile::SKINNY.bm;
+        assert_eq!(GLU_EPILOGUE_MAX_ROWS, skinny);
+        let plan =
+            |m| crate::tc_plan::TcGemmPlan::new([m, 8192, 1024], 1024, 8192, false, false, 132);
+        assert_eq!(plan(51).unwrap().tile, crate::tc_plan::TcTile::SKINNY);
+        assert!(plan(GLU_EPILOGUE_MAX_ROWS + 1).unwrap().tile != crate::tc_plan::TcTile::SKINNY);
+        assert!(
+            plan(51)
+                .unwrap()
+                .with_glu(crate::GluActivation::GeluTanh)
+                .is_some()
+        );
+    }
 
     #[test]
     fn matmul_on_cpu_is_burns_matmul_bitwise() {

@@ -4,8 +4,9 @@
 //! bound by how fast they pull the weights from HBM, and with a few rows each they keep too few
 //! bytes in flight to reach the bandwidth. One launch of prefetches ahead of them (after the
 //! layer's QKV projection, while attention runs) starts the HBM reads early; the GEMMs then find
-//! the weights in L2. A hint only: no value read or written by any kernel changes. Off by default
-//! until it has been measured on a GPU (built 2026-12-22; no device call of that session ran).
+//! the weights in L2. A hint only: no value read or written by any kernel changes. Off by default:
+//! on an H100 (2026-12-22, bench/gpu/RESULTS.md §0000000000) it made every loop slower, Pi0 N=1
+//! 9.45 → 10.26 ms, N=10 13.20 → 14.18 ms, Pi0.5 1.08×, SmolVLA 1.07×. Kept as an A/B knob.
 
 use core::sync::atomic::{AtomicU8, Ordering};
 

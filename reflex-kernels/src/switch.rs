@@ -151,7 +151,10 @@ pub fn gemm_cluster_reduce() -> bool {
 /// Whether a packed gate/up projection on the tensor-core GEMM writes `act(gate)·up` from its
 /// epilogue instead of both halves for a separate GLU kernel (off by default; the roundings are
 /// the two kernels'). Only where the GEMM needs no split workspace: no split, or
-/// [`set_gemm_cluster_reduce`] on. An A/B knob (`reflex bench --gemm-glu`).
+/// [`set_gemm_cluster_reduce`] on. On, skinny gate/ups ([`crate::GLU_EPILOGUE_MAX_ROWS`] rows)
+/// take the tensor-core GEMM even where cuBLASLt would run them. An A/B knob (`reflex bench
+/// --gemm-glu`): under the earlier 65-row cuBLASLt rule it made Pi0 N=1's loop 1.019× faster
+/// (H100, 2026-12-22), cuBLASLt for every row 1.023×; the two together are not measured yet.
 pub fn set_gemm_glu(enabled: bool) {
     GEMM_GLU.store(enabled, Ordering::Relaxed);
 }
@@ -164,7 +167,8 @@ pub fn gemm_glu() -> bool {
 /// Sets how many GEMM CTAs per multiprocessor the tensor-core GEMM's split planner aims at
 /// (default 1; 0 is taken as 1): more splits keep more weight bytes in flight for the expert's
 /// few rows, for more partials to sum. An A/B knob (`reflex bench --gemm-ctas-per-sm`); the
-/// results change only in f32 summation order.
+/// results change only in f32 summation order. With the reduce kernel, 2 and 4 made Pi0 N=1's
+/// loop 1.025× and 1.048× slower (H100, 2026-12-22, the expert on the tensor-core GEMM).
 pub fn set_gemm_ctas_per_sm(ctas: usize) {
     GEMM_CTAS_PER_SM.store(ctas.max(1), Ordering::Relaxed);
 }

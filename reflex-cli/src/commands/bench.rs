@@ -60,13 +60,12 @@ pub struct BenchArgs {
     /// runs them).
     #[arg(long)]
     pub no_tensor_cores: bool,
-    /// Run every bf16/f16 projection on reflex-kernels' tensor-core GEMM (by default those of
-    /// `CUBLASLT_MIN_ROWS` rows or more run cuBLASLt where libcublasLt and CUPTI load): the GEMM
-    /// A/B.
+    /// Run every bf16/f16 projection on reflex-kernels' tensor-core GEMM (by default every one
+    /// runs cuBLASLt where libcublasLt and CUPTI load, see `--cublaslt-min-rows`): the GEMM A/B.
     #[arg(long)]
     pub no_cublaslt: bool,
-    /// The fewest rows a projection needs to run cuBLASLt (default `CUBLASLT_MIN_ROWS`, 65: the
-    /// expert's 50-51 rows on the tensor-core GEMM); 1 sends every projection to cuBLASLt.
+    /// The fewest rows a projection needs to run cuBLASLt (default `CUBLASLT_MIN_ROWS`, 1: every
+    /// projection); 65 keeps the expert's 50-51 rows on the tensor-core GEMM, the earlier rule.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub cublaslt_min_rows: Option<u32>,
     /// Resident tensor-core attention CTAs per multiprocessor that the attention's key-split
