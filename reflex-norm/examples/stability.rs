@@ -286,14 +286,16 @@ fn linear(w: &[f32], b: &[f32], d_in: usize, d_out: usize, dtype: DType, dev: &D
 }
 
 /// One norm of the stack.
+/// The tensor and the AdaRMSNorm are boxed: unboxed they are several times the size of
+/// [`RmsNorm`] (a bare tensor more so with the `cuda` feature), which clippy rejects.
 enum Norm {
     /// Every op in the activation dtype (the "plain" bf16 norm):
     /// [`reflex_norm::rms_norm_activation_dtype`], the same definition the real-expert rerun uses.
-    ActivationDtype { weight: Tensor<1>, eps: f64 },
+    ActivationDtype { weight: Box<Tensor<1>>, eps: f64 },
     /// This crate's f32-statistics Gemma norm.
     F32(RmsNorm),
     /// The paper's AdaRMSNorm.
-    Ada(AdaRmsNorm),
+    Ada(Box<AdaRmsNorm>),
 }
 
 impl Norm {
@@ -308,7 +310,7 @@ impl Norm {
         let d = a.width;
         match variant {
             Variant::Bf16Stats => Norm::ActivationDtype {
-                weight: tensor(w, [d], dt, dev),
+                weight: Box::new(tensor(w, [d], dt, dev)),
                 eps: 1e-6,
             },
             Variant::F32Norm => {
@@ -320,7 +322,7 @@ impl Norm {
                 let cond = a.time_dim + a.state_dim;
                 n.mlp_in = linear(&ada.w_in, &ada.b_in, cond, a.ada_hidden, dt, dev);
                 n.mlp_out = linear(&ada.w_out, &ada.b_out, a.ada_hidden, d, dt, dev);
-                Norm::Ada(n)
+                Norm::Ada(Box::new(n))
             }
         }
     }
@@ -328,7 +330,7 @@ impl Norm {
     fn forward(&self, x: Tensor<2>, c: &Tensor<2>) -> Tensor<2> {
         match self {
             Norm::ActivationDtype { weight, eps } => {
-                rms_norm_activation_dtype(x, weight.clone(), *eps, true)
+                rms_norm_activation_dtype(x, (**weight).clone(), *eps, true)
             }
             Norm::F32(n) => n.forward(x),
             Norm::Ada(n) => n.forward(x, c.clone()),
