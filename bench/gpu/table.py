@@ -73,7 +73,7 @@ WORKLOADS = [
     ("pi0_n1_r65", "Pi0 N=1 (cuBLASLt from 65 rows, the earlier rule)"),
 ]
 MAIN = ("pi0_n1", "pi0_n10", "pi05_n1", "smolvla_n1")
-REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, for the notes)
+REFLEX_RUNS = {  # run name -> the workload of its inference table
     "pi0": "pi0_n10",
     "pi0_n1": "pi0_n1",
     "pi05": "pi05_n1",
@@ -107,12 +107,8 @@ REFLEX_RUNS = {  # run name -> (workload of its inference table, bench flags, fo
     "pi0_n1_glu1": "pi0_n1_glu1",
     "pi0_n1_r65": "pi0_n1_r65",
 }
-OPTIONAL_RUNS = ("pi0_n1", "pi0_f32", "pi0_nocapture", "pi0_n1_nocublas", "pi0_nocublas",
-                 "pi0_n1_cupti", "pi0_n1_mk32", "pi0_n1_mk16", "pi0_n1_lt1", "pi0_lt1",
-                 "pi0_n1_sb", "pi0_sb", "pi0_p32", "pi0_n1_cl", "pi0_n1_glu", "pi0_n1_cl2",
-                 "pi0_glu", "pi0_mk320", "pi0_n1_pf", "pi0_n1_pfattn", "pi0_pf",
-                 "pi05_pf", "smolvla_pf", "pi0_pfkv", "pi0_n1_g2", "pi0_n1_g4",
-                 "pi0_n1_pfg2", "pi0_n1_glu1", "pi0_n1_r65")
+# Every run but the three the table is built on may be missing without a "not run" row.
+OPTIONAL_RUNS = tuple(r for r in REFLEX_RUNS if r not in ("pi0", "pi05", "smolvla"))
 
 
 # ------------------------------------------------------------------------------------------------

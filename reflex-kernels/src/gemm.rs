@@ -91,13 +91,14 @@ pub const CUBLASLT_MIN_ROWS: usize = 1;
 /// projection: the tensor-core GEMM's skinny tile (the expert's 50-51 rows), where one launch
 /// and one `[M, 2·H]` round trip fewer paid (bench/gpu/RESULTS.md §0000000000). Wider gate/ups
 /// stay on cuBLASLt, which beats the tensor-core GEMM there.
-pub const GLU_EPILOGUE_MAX_ROWS: usize = 64;
+pub const GLU_EPILOGUE_MAX_ROWS: usize = crate::tc_plan::TcTile::SKINNY.bm;
 
 /// `lin.forward(x)`, the models' every projection.
 ///
 /// CUDA (fused kernels and [`crate::set_tensor_cores`] on, bf16/f16, `K` and `N`
-/// multiples of 8): cuBLASLt for [`crate::cublaslt_min_rows`] rows or more where it loads, else the
-/// tensor-core GEMM, the bias fused either way, `x`'s leading dims flattened to rows. Elsewhere: `lin.forward(x)`, so CPU results are bitwise burn's.
+/// multiples of 8): cuBLASLt for [`crate::cublaslt_min_rows`] rows or more where it loads, else
+/// the tensor-core GEMM, the bias fused either way, `x`'s leading dims flattened to rows.
+/// Elsewhere: `lin.forward(x)`, so CPU results are bitwise burn's.
 ///
 /// # Shapes
 /// - `x`: `[..., K]` → `[..., N]` for a weight `[K, N]`
@@ -114,8 +115,7 @@ pub fn linear<const R: usize>(lin: &Linear, x: Tensor<R>) -> Tensor<R> {
             let k = dims[R - 1];
             let rows = dims[..R - 1].iter().product::<usize>();
             let n = w.dims()[1];
-            let cublas = crate::switch::cublaslt_enabled() && rows >= crate::cublaslt_min_rows();
-            let y = crate::cube::linear(x.reshape([rows, k]), w, bias, cublas);
+            let y = crate::cube::linear(x.reshape([rows, k]), w, bias, cublaslt_takes(rows));
             let mut out = dims;
             out[R - 1] = n;
             return y.reshape(out);
@@ -146,9 +146,7 @@ pub fn linear_glu<const R: usize>(
         let k = dims[R - 1];
         let rows = dims[..R - 1].iter().product::<usize>();
         let [_, n] = w.dims();
-        let cublas = crate::switch::cublaslt_enabled()
-            && rows >= crate::cublaslt_min_rows()
-            && rows > GLU_EPILOGUE_MAX_ROWS;
+        let cublas = cublaslt_takes(rows) && rows > GLU_EPILOGUE_MAX_ROWS;
         if crate::switch::gemm_glu()
             && !cublas
             && lin.bias.is_none()
@@ -180,6 +178,12 @@ pub fn row_major<const R: usize>(w: Tensor<R>) -> Tensor<R> {
         return crate::cube::contiguous(w);
     }
     w
+}
+
+/// Whether cuBLASLt runs a projection of `rows` rows: switched on, and the row rule.
+#[cfg(feature = "cuda")]
+fn cublaslt_takes(rows: usize) -> bool {
+    crate::switch::cublaslt_enabled() && rows >= crate::cublaslt_min_rows()
 }
 
 /// Whether the tensor-core GEMM takes `x·w (+ bias)`: one 16-bit dtype for all, same device,

@@ -56,6 +56,7 @@ pub fn set_l2_prefetch(mode: L2Prefetch) {
 
 /// The prefetch mode (see [`set_l2_prefetch`]).
 pub fn l2_prefetch() -> L2Prefetch {
+    let stored = MODE.load(Ordering::Relaxed);
     [
         L2Prefetch::Off,
         L2Prefetch::Attention,
@@ -63,7 +64,7 @@ pub fn l2_prefetch() -> L2Prefetch {
         L2Prefetch::LayerKv,
     ]
     .into_iter()
-    .find(|&m| m as u8 == MODE.load(Ordering::Relaxed))
+    .find(|&m| m as u8 == stored)
     .unwrap_or_default()
 }
 
