@@ -2,12 +2,14 @@
 # Issue 10 on the GPU machine: Reflex (reflex bench --random ...), the reflex-kernels checks and the
 # LeRobot 0.6.1 peer, on one card, then one table. Run from the repository root with OUT set:
 #
-#   bash bench/gpu/run_all.sh [STAGE ...]   STAGE: kernels selftest reflex profile trace lerobot compile table
+#   bash bench/gpu/run_all.sh [STAGE ...]   STAGE: kernels selftest reflex ab profile trace lerobot compile table
 #                                           (default: all but profile, which has not produced rows yet)
 #
 #   kernels  kernel-selftest --quick, kernel-bench, kernels_torch.py, combine.py -> kernels.md
 #   selftest reflex selftest --device cuda: tiny PI0/PI0.5/SmolVLA, then full-size PI0, vs the CPU oracle
 #   reflex   reflex bench --random pi0 (N=10, sweep 1,10), pi05, smolvla (N=1), then pi0_n1, pi0_f32
+#   ab       AB_RUNS (run names as in REFLEX_RUNS) interleaved for AB_ROUNDS rounds -> ab.md.
+#            Not in the default stages
 #   lerobot  lerobot_peer.py eager bf16: pi0, pi05, smolvla, pi0_n10 (20 images + 480 text tokens), one process each
 #   profile  ncu over one Reflex chunk (reflex bench --profile-chunk): each kernel's GPU time, Pi0
 #            N=1 and N=10 -> profile_<run>.csv, kernel_profile.py -> profile_<run>.md. Not in the
@@ -47,6 +49,9 @@
 #                     pi0_n1_sb / pi0_sb (the previous attention kernel: single-buffered, f32
 #                     partials), pi0_p32 (N=10, double-buffered with f32 partials)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
+#   AB_RUNS="pi0_n1 pi0_n1_glu1 pi0_n1_r65" AB_ROUNDS=2 AB_CHUNKS=$RX_CHUNKS   the ab stage (the first
+#                     run is the ratios' base; pi0_n10 is pi0 without the sweep, pi0_mk240 /
+#                     pi0_mk480 N=10 with attention splits of >= 240 / 480 keys)
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
@@ -91,6 +96,9 @@ RX_CHUNKS=${RX_CHUNKS:-20}
 RX_WARMUP=${RX_WARMUP:-12}
 RX_SWEEP=${RX_SWEEP:-10}
 RX_EXTRA=${RX_EXTRA:-}
+AB_RUNS=${AB_RUNS:-"pi0_n1 pi0_n1_glu1 pi0_n1_r65"}
+AB_ROUNDS=${AB_ROUNDS:-2}
+AB_CHUNKS=${AB_CHUNKS:-$RX_CHUNKS}
 LEROBOT_MODELS=${LEROBOT_MODELS:-"pi0 pi05 smolvla pi0_n10"}
 LEROBOT_CHUNKS=${LEROBOT_CHUNKS:-30}
 LEROBOT_WARMUP=${LEROBOT_WARMUP:-5}
@@ -240,6 +248,93 @@ stage_kernels() {
     stash
 }
 
+# run_spec RUN: set want (its timeout), args (reflex bench flags) and envs (env assignments) for
+# a named run; returns 1 for an unknown one. The reflex and ab stages share it.
+run_spec() {
+    envs=""
+    case $1 in
+        pi0) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10" ;;
+        pi05) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1" ;;
+        smolvla) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1" ;;
+        pi0_n1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
+        pi0_f32) want=$T_PI0_F32; args="--random pi0 --dtype f32 --window 1 --windows 1" ;;
+        # The same as pi0_n1 with reflex-kernels' plain burn ops: fused vs unfused.
+        pi0_unfused) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --unfused" ;;
+        # The same as pi0_n1 / pi0 without the tensor-core GEMM and attention: their A/B.
+        pi0_n1_notc) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-tensor-cores" ;;
+        pi0_notc) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --no-tensor-cores" ;;
+        # The same as pi0_n1 with the loop run op by op instead of replayed as a CUDA graph.
+        pi0_nocapture) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture" ;;
+        # The same as pi0_n1 with every frame encode run op by op instead of replayed as a
+        # CUDA graph (bench's default on cuda since 2026-12-13): the encode graph's A/B.
+        pi0_n1_nocapobs) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture-observe" ;;
+        # The same as pi0_n1 / pi0 with every projection on reflex-kernels' tensor-core GEMM
+        # instead of cuBLASLt (the default where libcublasLt and CUPTI load): the GEMM A/B.
+        pi0_n1_nocublas) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-cublaslt" ;;
+        pi0_nocublas) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --no-cublaslt" ;;
+        # The N=10 chunk with the attention planner set for 3 resident CTAs per SM (the plan
+        # before it knew the kernel fits 2): the planner's A/B against pi0.
+        pi0_ctas3) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-ctas-per-sm 3" ;;
+        # pi0_n1 with attention key splits of at least 32 / 16 keys (default 64, which
+        # leaves N=1's 8 splits x 7 row blocks on 56 of 132 SMs): the split planner's A/B.
+        pi0_n1_mk32) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-min-keys 32" ;;
+        pi0_n1_mk16) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-min-keys 16" ;;
+        # pi0_n1 with CUPTI left attached after cuBLASLt's stream probe (default: detached
+        # with cuptiFinalize): the detach's A/B.
+        pi0_n1_cupti) want=$T_PI0_N1; envs="REFLEX_CUPTI_FINALIZE=0"; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
+        # pi0_n1 / pi0 with every projection on cuBLASLt, the expert's 50-51 rows included
+        # (the default since 2026-12-22; these runs now repeat the default), and pi0_n1_r65
+        # with the earlier rule (cuBLASLt from 65 rows, the expert on the tensor-core GEMM).
+        pi0_n1_lt1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 1" ;;
+        pi0_n1_r65) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 65" ;;
+        pi0_lt1) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --cublaslt-min-rows 1" ;;
+        # pi0_n1 / pi0 on the previous attention kernel (single-buffered, f32 split partials;
+        # the default since 2026-12-14 is double-buffered with bf16 partials), and pi0 on the
+        # double-buffered kernel with f32 partials: the attention's A/B.
+        pi0_n1_sb) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-buffering single --attn-partials f32" ;;
+        pi0_sb) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-buffering single --attn-partials f32" ;;
+        pi0_p32) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-partials f32" ;;
+        # pi0_n1 with the GEMM's K splits summed in a thread-block cluster (no reduce kernel),
+        # then also the GLU in the gate/up epilogue, then also splits for 2 CTAs per SM; pi0
+        # with the first two; pi0 at N=10 with attention splits of >= 320 keys (about one
+        # CTA per SM, half the partials): the GEMM's and the split planner's A/B.
+        pi0_n1_cl) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster" ;;
+        pi0_n1_glu) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster --gemm-glu fused" ;;
+        pi0_n1_cl2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster --gemm-glu fused --gemm-ctas-per-sm 2" ;;
+        pi0_glu) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --gemm-reduce cluster --gemm-glu fused" ;;
+        pi0_mk320) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 320" ;;
+        # pi0_n1 / pi0 / pi05 / smolvla with the L2 prefetch in the loop (after each QKV
+        # projection, the rest of the layer and the next QKV; default off), pi0_n1 warming
+        # only the output projection and gate/up, pi0 with the next layer's K/V too: the
+        # prefetch's A/B.
+        pi0_n1_pf) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
+        pi0_n1_pfattn) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch attention" ;;
+        pi0_pfkv) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer-kv" ;;
+        # pi0_n1 with the GEMM's split planner aiming at 2 / 4 CTAs per SM (default 1) and the
+        # reduce kernel: more K splits, so more weight bytes in flight per SM (gate/up splits
+        # in 2 / 4, down in 16), for one more reduce launch (gate/up); pi0_n1_pfg2 adds the
+        # prefetch.
+        pi0_n1_g2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2" ;;
+        pi0_n1_g4) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 4" ;;
+        # pi0_n1 with only the GLU in gate/up's epilogue (gate/up has no split at 51 rows, so
+        # no cluster is needed): one GLU launch fewer per layer step. Since 2026-12-22 this
+        # also moves the expert's gate/up off cuBLASLt onto the tensor-core GEMM (the other
+        # projections stay on cuBLASLt), a combination not yet measured.
+        pi0_n1_glu1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-glu fused" ;;
+        pi0_n1_pfg2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2 --l2-prefetch layer" ;;
+        pi0_pf) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer" ;;
+        pi05_pf) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
+        smolvla_pf) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
+        # Pi0 N=10 with attention splits of at least 240 / 480 keys (24 / 12 splits of the
+        # 5,651 keys instead of the planner's 36): the N=10 split count's A/B beside pi0_mk320.
+        pi0_mk240) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 240" ;;
+        pi0_mk480) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 480" ;;
+        # pi0 at N=10 without the N sweep (the ab stage's N=10 baseline: shorter than pi0).
+        pi0_n10) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10" ;;
+        *) return 1 ;;
+    esac
+}
+
 stage_reflex() {
     local r t want args envs
     if [ ! -x "$BIN/reflex" ]; then
@@ -248,82 +343,7 @@ stage_reflex() {
     fi
     "$BIN/reflex" --version > "$OUT/reflex_version.txt" 2>&1
     for r in $REFLEX_RUNS; do
-        envs=""
-        case $r in
-            pi0) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10" ;;
-            pi05) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1" ;;
-            smolvla) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1" ;;
-            pi0_n1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
-            pi0_f32) want=$T_PI0_F32; args="--random pi0 --dtype f32 --window 1 --windows 1" ;;
-            # The same as pi0_n1 with reflex-kernels' plain burn ops: fused vs unfused.
-            pi0_unfused) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --unfused" ;;
-            # The same as pi0_n1 / pi0 without the tensor-core GEMM and attention: their A/B.
-            pi0_n1_notc) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-tensor-cores" ;;
-            pi0_notc) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --no-tensor-cores" ;;
-            # The same as pi0_n1 with the loop run op by op instead of replayed as a CUDA graph.
-            pi0_nocapture) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture" ;;
-            # The same as pi0_n1 with every frame encode run op by op instead of replayed as a
-            # CUDA graph (bench's default on cuda since 2026-12-13): the encode graph's A/B.
-            pi0_n1_nocapobs) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture-observe" ;;
-            # The same as pi0_n1 / pi0 with every projection on reflex-kernels' tensor-core GEMM
-            # instead of cuBLASLt (the default where libcublasLt and CUPTI load): the GEMM A/B.
-            pi0_n1_nocublas) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-cublaslt" ;;
-            pi0_nocublas) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --no-cublaslt" ;;
-            # The N=10 chunk with the attention planner set for 3 resident CTAs per SM (the plan
-            # before it knew the kernel fits 2): the planner's A/B against pi0.
-            pi0_ctas3) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-ctas-per-sm 3" ;;
-            # pi0_n1 with attention key splits of at least 32 / 16 keys (default 64, which
-            # leaves N=1's 8 splits x 7 row blocks on 56 of 132 SMs): the split planner's A/B.
-            pi0_n1_mk32) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-min-keys 32" ;;
-            pi0_n1_mk16) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-min-keys 16" ;;
-            # pi0_n1 with CUPTI left attached after cuBLASLt's stream probe (default: detached
-            # with cuptiFinalize): the detach's A/B.
-            pi0_n1_cupti) want=$T_PI0_N1; envs="REFLEX_CUPTI_FINALIZE=0"; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
-            # pi0_n1 / pi0 with every projection on cuBLASLt, the expert's 50-51 rows included
-            # (the default since 2026-12-22; these runs now repeat the default), and pi0_n1_r65
-            # with the earlier rule (cuBLASLt from 65 rows, the expert on the tensor-core GEMM).
-            pi0_n1_lt1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 1" ;;
-            pi0_n1_r65) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 65" ;;
-            pi0_lt1) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --cublaslt-min-rows 1" ;;
-            # pi0_n1 / pi0 on the previous attention kernel (single-buffered, f32 split partials;
-            # the default since 2026-12-14 is double-buffered with bf16 partials), and pi0 on the
-            # double-buffered kernel with f32 partials: the attention's A/B.
-            pi0_n1_sb) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-buffering single --attn-partials f32" ;;
-            pi0_sb) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-buffering single --attn-partials f32" ;;
-            pi0_p32) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-partials f32" ;;
-            # pi0_n1 with the GEMM's K splits summed in a thread-block cluster (no reduce kernel),
-            # then also the GLU in the gate/up epilogue, then also splits for 2 CTAs per SM; pi0
-            # with the first two; pi0 at N=10 with attention splits of >= 320 keys (about one
-            # CTA per SM, half the partials): the GEMM's and the split planner's A/B.
-            pi0_n1_cl) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster" ;;
-            pi0_n1_glu) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster --gemm-glu fused" ;;
-            pi0_n1_cl2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster --gemm-glu fused --gemm-ctas-per-sm 2" ;;
-            pi0_glu) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --gemm-reduce cluster --gemm-glu fused" ;;
-            pi0_mk320) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 320" ;;
-            # pi0_n1 / pi0 / pi05 / smolvla with the L2 prefetch in the loop (after each QKV
-            # projection, the rest of the layer and the next QKV; default off), pi0_n1 warming
-            # only the output projection and gate/up, pi0 with the next layer's K/V too: the
-            # prefetch's A/B.
-            pi0_n1_pf) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
-            pi0_n1_pfattn) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch attention" ;;
-            pi0_pfkv) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer-kv" ;;
-            # pi0_n1 with the GEMM's split planner aiming at 2 / 4 CTAs per SM (default 1) and the
-            # reduce kernel: more K splits, so more weight bytes in flight per SM (gate/up splits
-            # in 2 / 4, down in 16), for one more reduce launch (gate/up); pi0_n1_pfg2 adds the
-            # prefetch.
-            pi0_n1_g2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2" ;;
-            pi0_n1_g4) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 4" ;;
-            # pi0_n1 with only the GLU in gate/up's epilogue (gate/up has no split at 51 rows, so
-            # no cluster is needed): one GLU launch fewer per layer step. Since 2026-12-22 this
-            # also moves the expert's gate/up off cuBLASLt onto the tensor-core GEMM (the other
-            # projections stay on cuBLASLt), a combination not yet measured.
-            pi0_n1_glu1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-glu fused" ;;
-            pi0_n1_pfg2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2 --l2-prefetch layer" ;;
-            pi0_pf) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer" ;;
-            pi05_pf) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
-            smolvla_pf) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
-            *) skip "reflex_$r" "unknown run (pi0 pi05 smolvla pi0_n1 pi0_f32 pi0_unfused pi0_n1_notc pi0_notc pi0_nocapture pi0_n1_nocapobs pi0_n1_nocublas pi0_nocublas pi0_ctas3 pi0_n1_mk32 pi0_n1_mk16 pi0_n1_cupti pi0_n1_lt1 pi0_lt1 pi0_n1_sb pi0_sb pi0_p32 pi0_n1_cl pi0_n1_glu pi0_n1_cl2 pi0_glu pi0_mk320 pi0_n1_pf pi0_n1_pfattn pi0_pf pi05_pf smolvla_pf pi0_pfkv pi0_n1_g2 pi0_n1_g4 pi0_n1_pfg2 pi0_n1_glu1 pi0_n1_r65)"; continue ;;
-        esac
+        run_spec "$r" || { skip "reflex_$r" "unknown run (see run_spec in run_all.sh)"; continue; }
         t=$(allot "$want")
         if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi
         # shellcheck disable=SC2086 # args are lists of flags
@@ -334,6 +354,29 @@ stage_reflex() {
     # cubecl's autotune cache (target/environment under the repo root): its size says whether
     # later runs could reuse it.
     [ -d target/environment ] && du -sh target/environment > "$OUT/cubecl_cache.txt" 2>&1
+    stash
+}
+
+# The interleaved A/B: AB_ROUNDS rounds, each running every run of AB_RUNS once (its own process),
+# so the card's drift falls on every run alike -> ab_<run>_<round>.json, and ab_table.py's
+# $OUT/ab.md (each run's loop, act and chunk per round, and its ratio to the first run).
+stage_ab() {
+    local r k t want args envs
+    if [ ! -x "$BIN/reflex" ]; then skip ab "no $BIN/reflex"; return 0; fi
+    for k in $(seq 1 "$AB_ROUNDS"); do
+        for r in $AB_RUNS; do
+            run_spec "$r" || { skip "ab_${r}_$k" "unknown run (see run_spec in run_all.sh)"; continue; }
+            t=$(allot "$want")
+            if [ "$t" = 0 ]; then skip "ab_${r}_$k" budget; continue; fi
+            # shellcheck disable=SC2086 # args are lists of flags
+            step "ab_${r}_$k" "$t" env $envs "$BIN/reflex" bench $args --device cuda --text-tokens 48 \
+                --chunks "$AB_CHUNKS" --warmup "$RX_WARMUP" --sweep-chunks "$RX_SWEEP" --sim-seconds 10 \
+                $RX_EXTRA --json "$OUT/ab_${r}_$k.json"
+        done
+    done
+    # shellcheck disable=SC2086 # a list of run names
+    python3 bench/gpu/ab_table.py "$OUT" $AB_RUNS > "$OUT/ab.md" 2> "$OUT/ab_table.err"
+    log "ab_table.py: rc $? ($OUT/ab.md)"
     stash
 }
 
@@ -504,8 +547,8 @@ gpu_info
 [ -x "$BIN/reflex" ] && ldd "$BIN/reflex" > "$OUT/ldd_reflex.txt" 2>&1
 for s in $stages; do
     case $s in
-        kernels|selftest|reflex|profile|trace|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
-        *) log "unknown stage '$s' (kernels selftest reflex profile trace lerobot compile table)" ;;
+        kernels|selftest|reflex|ab|profile|trace|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
+        *) log "unknown stage '$s' (kernels selftest reflex ab profile trace lerobot compile table)" ;;
     esac
 done
 stash
@@ -526,5 +569,6 @@ if [ -f "$OUT/kernel_selftest.txt" ]; then
 fi
 [ -s "$OUT/kernels.md" ] && { echo "-- kernels.md:"; cat "$OUT/kernels.md"; }
 for f in "$OUT"/selftest_tiny.txt "$OUT"/selftest_pi0.txt; do [ -s "$f" ] && grep "^|" "$f"; done
+[ -s "$OUT/ab.md" ] && { echo; echo "-- ab.md:"; cat "$OUT/ab.md"; }
 [ -s "$OUT/table.md" ] && { echo; cat "$OUT/table.md"; }
 log "done in $(( $(date +%s) - START ))s"
