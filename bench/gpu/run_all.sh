@@ -49,9 +49,10 @@
 #                     pi0_n1_sb / pi0_sb (the previous attention kernel: single-buffered, f32
 #                     partials), pi0_p32 (N=10, double-buffered with f32 partials)
 #   T_PI0=300 T_PI05=150 T_SMOLVLA=150 T_PI0_N1=120 T_PI0_F32=150   per-run timeouts, s
-#   AB_RUNS="pi0_n1 pi0_n1_glu1 pi0_n1_r65" AB_ROUNDS=2 AB_CHUNKS=$RX_CHUNKS   the ab stage (the first
+#   AB_RUNS="pi0_n1 pi0_n1_glu1 pi0_n1_r65" AB_ROUNDS=2 AB_CHUNKS=$RX_CHUNKS AB_OUT=ab.md   the ab stage (the first
 #                     run is the ratios' base; pi0_n10 is pi0 without the sweep, pi0_mk240 /
-#                     pi0_mk480 N=10 with attention splits of >= 240 / 480 keys)
+#                     pi0_mk480 N=10 with attention splits of >= 240 / 480 keys, pi0_n1_c4 / pi0_c4
+#                     N=1 / N=10 with the attention's scores in four mma chains)
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
@@ -99,6 +100,7 @@ RX_EXTRA=${RX_EXTRA:-}
 AB_RUNS=${AB_RUNS:-"pi0_n1 pi0_n1_glu1 pi0_n1_r65"}
 AB_ROUNDS=${AB_ROUNDS:-2}
 AB_CHUNKS=${AB_CHUNKS:-$RX_CHUNKS}
+AB_OUT=${AB_OUT:-ab.md}
 LEROBOT_MODELS=${LEROBOT_MODELS:-"pi0 pi05 smolvla pi0_n10"}
 LEROBOT_CHUNKS=${LEROBOT_CHUNKS:-30}
 LEROBOT_WARMUP=${LEROBOT_WARMUP:-5}
@@ -329,6 +331,10 @@ run_spec() {
         # 5,651 keys instead of the planner's 36): the N=10 split count's A/B beside pi0_mk320.
         pi0_mk240) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 240" ;;
         pi0_mk480) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 480" ;;
+        # pi0_n1 / pi0 at N=10 with the attention's scores in four mma chains instead of two
+        # (--attn-s-chains4: more registers, a shorter dependent chain per 16-key tile).
+        pi0_n1_c4) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-s-chains4" ;;
+        pi0_c4) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-s-chains4" ;;
         # pi0 at N=10 without the N sweep (the ab stage's N=10 baseline: shorter than pi0).
         pi0_n10) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10" ;;
         *) return 1 ;;
@@ -375,8 +381,8 @@ stage_ab() {
         done
     done
     # shellcheck disable=SC2086 # a list of run names
-    python3 bench/gpu/ab_table.py "$OUT" $AB_RUNS > "$OUT/ab.md" 2> "$OUT/ab_table.err"
-    log "ab_table.py: rc $? ($OUT/ab.md)"
+    python3 bench/gpu/ab_table.py "$OUT" $AB_RUNS > "$OUT/$AB_OUT" 2> "$OUT/ab_table.err"
+    log "ab_table.py: rc $? ($OUT/$AB_OUT)"
     stash
 }
 
@@ -569,6 +575,6 @@ if [ -f "$OUT/kernel_selftest.txt" ]; then
 fi
 [ -s "$OUT/kernels.md" ] && { echo "-- kernels.md:"; cat "$OUT/kernels.md"; }
 for f in "$OUT"/selftest_tiny.txt "$OUT"/selftest_pi0.txt; do [ -s "$f" ] && grep "^|" "$f"; done
-[ -s "$OUT/ab.md" ] && { echo; echo "-- ab.md:"; cat "$OUT/ab.md"; }
+for f in "$OUT"/ab*.md; do [ -s "$f" ] && { echo; echo "-- ${f##*/}:"; cat "$f"; }; done
 [ -s "$OUT/table.md" ] && { echo; cat "$OUT/table.md"; }
 log "done in $(( $(date +%s) - START ))s"
