@@ -52,7 +52,8 @@
 #   AB_RUNS="pi0_n1 pi0_n1_glu1 pi0_n1_r65" AB_ROUNDS=2 AB_CHUNKS=$RX_CHUNKS AB_OUT=ab.md   the ab stage (the first
 #                     run is the ratios' base; pi0_n10 is pi0 without the sweep, pi0_mk240 /
 #                     pi0_mk480 N=10 with attention splits of >= 240 / 480 keys, pi0_n1_c4 / pi0_c4
-#                     N=1 / N=10 with the attention's scores in four mma chains)
+#                     N=1 / N=10 with the attention's scores in four mma chains, pi0_ctas1 /
+#                     pi0_n1_ctas1 with the attention planner at 1 CTA per SM)
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
@@ -335,6 +336,11 @@ run_spec() {
         # (--attn-s-chains4: more registers, a shorter dependent chain per 16-key tile).
         pi0_n1_c4) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-s-chains4" ;;
         pi0_c4) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-s-chains4" ;;
+        # The attention planner filling one wave of 1 CTA per SM instead of 2: N=10's loop gets
+        # 18 key splits instead of 36, N=1's stays at 8 (611 keys, >= 64 per split); the frame
+        # encode's attention plans change too (fewer splits).
+        pi0_ctas1) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-ctas-per-sm 1" ;;
+        pi0_n1_ctas1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-ctas-per-sm 1" ;;
         # pi0 at N=10 without the N sweep (the ab stage's N=10 baseline: shorter than pi0).
         pi0_n10) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10" ;;
         *) return 1 ;;
