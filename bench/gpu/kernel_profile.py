@@ -21,7 +21,10 @@ from collections import defaultdict
 # (category, pattern on the lower-cased kernel name); the first match wins.
 CATEGORIES = [
     ("GEMM, tensor cores", r"reflex_gemm_tc"),
-    ("GEMM, split-K reduce", r"reflex_gemm_reduce"),
+    # cuBLASLt's split-K reduce kernel (its name holds "cublaslt" too, so it goes first).
+    ("GEMM, split-K reduce", r"reflex_gemm_reduce|splitkreduce"),
+    # cuBLASLt's Hopper kernels are named nvjet_sm90_*.
+    ("GEMM, cuBLASLt", r"^nvjet|cublaslt"),
     ("GEMM, burn/cubek", r"matmul|gemm|gemv"),
     ("attention, tensor cores", r"reflex_attn_tc"),
     ("attention, combine", r"reflex_attn_combine|attention_combine"),

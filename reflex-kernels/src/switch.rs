@@ -14,6 +14,7 @@ static ATTN_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_CTA
 static CUBLASLT_MIN_ROWS: AtomicUsize = AtomicUsize::new(crate::CUBLASLT_MIN_ROWS);
 static ATTN_PART16: AtomicBool = AtomicBool::new(true);
 static ATTN_CHAINS4: AtomicBool = AtomicBool::new(false);
+static ATTN_COMBINE_LANES: AtomicBool = AtomicBool::new(true);
 static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(true);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
@@ -119,6 +120,20 @@ pub fn set_attention_s_chains4(enabled: bool) {
 /// Whether the attention's scores run in four mma chains (see [`set_attention_s_chains4`]).
 pub fn attention_s_chains4() -> bool {
     ATTN_CHAINS4.load(Ordering::Relaxed)
+}
+
+/// Whether the tensor-core attention's combine spreads each output's key splits over several
+/// adjacent lanes (on by default: up to 8 lanes, each summing at least 4 splits, then a shuffle
+/// butterfly; [`TcAttentionPlan::with_combine_lanes`](crate::tc_plan::TcAttentionPlan::with_combine_lanes))
+/// rather than one thread walking every split. The f32 sum order changes with it. An A/B knob
+/// (`reflex bench --attn-combine single`).
+pub fn set_attention_combine_lanes(enabled: bool) {
+    ATTN_COMBINE_LANES.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the combine spreads splits over lanes (see [`set_attention_combine_lanes`]).
+pub fn attention_combine_lanes() -> bool {
+    ATTN_COMBINE_LANES.load(Ordering::Relaxed)
 }
 
 /// Whether the tensor-core attention runs its double-buffered kernel (half of Q in registers, two

@@ -304,7 +304,15 @@ pub struct TcAttentionPlan {
     /// one barrier per tile; [`crate::set_attention_double_buffer`]); only for padded head dims
     /// of 128 and up.
     pub double_buffer: bool,
+    /// Adjacent lanes of the combine kernel per output (1, 2, 4 or 8), each summing every
+    /// `combine_lanes`-th split ([`crate::set_attention_combine_lanes`]).
+    pub combine_lanes: usize,
 }
+
+/// Most lanes the combine spreads one output's splits over.
+pub const ATTN_COMBINE_MAX_LANES: usize = 8;
+/// Fewest splits each combine lane sums before another lane is worth its shuffles.
+pub const ATTN_COMBINE_SPLITS_PER_LANE: usize = 4;
 
 impl TcAttentionPlan {
     /// The plan, or `None` when the kernel cannot take the problem: a head dim that is not a
@@ -351,6 +359,7 @@ impl TcAttentionPlan {
             part16: false,
             chains4: false,
             double_buffer: false,
+            combine_lanes: 1,
         })
     }
 
@@ -376,6 +385,23 @@ impl TcAttentionPlan {
     /// The same plan with S in four mma chains (`true`) or two.
     pub fn with_chains4(self, chains4: bool) -> Self {
         Self { chains4, ..self }
+    }
+
+    /// The same plan with the combine's splits spread over several lanes per output (`true`: the
+    /// largest power of two up to [`ATTN_COMBINE_MAX_LANES`] that leaves each lane at least
+    /// [`ATTN_COMBINE_SPLITS_PER_LANE`] splits) or one lane per output.
+    pub fn with_combine_lanes(self, spread: bool) -> Self {
+        let mut lanes = 1;
+        while spread
+            && lanes < ATTN_COMBINE_MAX_LANES
+            && self.splits >= 2 * lanes * ATTN_COMBINE_SPLITS_PER_LANE
+        {
+            lanes *= 2;
+        }
+        Self {
+            combine_lanes: lanes,
+            ..self
+        }
     }
 
     /// The same plan with its split partials in the operand type (`true`) or f32.
@@ -429,9 +455,11 @@ impl TcAttentionPlan {
         self.splits * self.batch * self.kv_heads * self.rows() * (acc + 2)
     }
 
-    /// The combine kernel's grid (256 threads, four head-dim elements each).
+    /// The combine kernel's grid (256 threads; `combine_lanes` of them per four head-dim
+    /// elements).
     pub fn combine_grid(&self) -> u32 {
-        (self.batch * self.kv_heads * self.rows() * self.head_dim / 4).div_ceil(256) as u32
+        let quads = self.batch * self.kv_heads * self.rows() * self.head_dim / 4;
+        (quads * self.combine_lanes).div_ceil(256) as u32
     }
 
     /// The `#define`s the kernel text is compiled with.
@@ -463,6 +491,7 @@ impl TcAttentionPlan {
             ("F16", self.f16 as usize),
             ("PART16", self.part16 as usize),
             ("CHAINS4", self.chains4 as usize),
+            ("CLANES", self.combine_lanes),
         ];
         for (k, v) in values {
             text += &format!("#define {k} {v}\n");
@@ -643,6 +672,34 @@ mod tests {
         assert_eq!(half.partial_len(), p.splits * 408 * 130);
         assert!(half.defines().contains("#define PART16 1\n"));
         assert_eq!(pi0_attention(40).partial_len(), 0);
+    }
+
+    #[test]
+    fn the_combine_spreads_many_splits_over_lanes() {
+        // Pi0 N=10 (36 splits) gets 8 lanes of 4-5 splits, N=1 (8) two of 4; one or a few
+        // splits keep one lane per output, as the earlier combine, and the switch off does too.
+        let lanes = |tk: usize, spread: bool| {
+            let p = pi0_attention(tk).with_combine_lanes(spread);
+            (p.splits, p.combine_lanes)
+        };
+        assert_eq!(lanes(5651, true), (36, 8));
+        assert_eq!(lanes(611, true), (8, 2));
+        assert_eq!(lanes(5651, false), (36, 1));
+        assert_eq!(lanes(40, true), (1, 1));
+        for tk in [17, 64, 200, 611, 1200, 2500, 5651, 20_000] {
+            let p = pi0_attention(tk).with_combine_lanes(true);
+            let l = p.combine_lanes;
+            assert!(l.is_power_of_two() && l <= ATTN_COMBINE_MAX_LANES, "{p:?}");
+            assert!(
+                l == 1 || p.splits >= l * ATTN_COMBINE_SPLITS_PER_LANE,
+                "{p:?}"
+            );
+            // Every (row, 4 head-dim elements) output has its lanes inside the grid.
+            let quads = 408 * 256 / 4;
+            let threads = p.combine_grid() as usize * 256;
+            assert!(threads >= quads * l && threads < quads * l + 256, "{p:?}");
+            assert!(p.defines().contains(&format!("#define CLANES {l}\n")));
+        }
     }
 
     #[test]

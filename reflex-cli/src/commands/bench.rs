@@ -93,6 +93,11 @@ pub struct BenchArgs {
     /// A/B knob.
     #[arg(long, value_enum)]
     pub attn_buffering: Option<AttnBuffering>,
+    /// The tensor-core attention's combine: each output's key splits spread over `lanes` (up to
+    /// 8 adjacent lanes, then a shuffle sum) or walked by a `single` thread (the earlier combine).
+    /// Default: the library's (`reflex_kernels::attention_combine_lanes`). An A/B knob.
+    #[arg(long, value_enum)]
+    pub attn_combine: Option<AttnCombine>,
     /// The tensor-core GEMM's A/B knobs.
     #[command(flatten)]
     pub gemm_args: crate::kernel_args::GemmArgs,
@@ -284,6 +289,8 @@ pub struct BenchReport {
     pub attn_s_chains4: bool,
     /// Whether the attention ran double-buffered (`--attn-buffering`).
     pub attn_double_buffer: bool,
+    /// Whether the attention's combine spread splits over lanes (`--attn-combine`).
+    pub attn_combine_lanes: bool,
     /// Whether the GEMM's splits summed in a cluster (`--gemm-reduce`).
     pub gemm_cluster_reduce: bool,
     /// Whether the gate/up GEMM fused the GLU (`--gemm-glu`).
@@ -312,6 +319,15 @@ pub enum AttnBuffering {
     Single,
     /// `reflex_attn_tc_db`: half of Q in registers, two K/V slots.
     Double,
+}
+
+/// `--attn-combine`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AttnCombine {
+    /// One thread per output walks every split.
+    Single,
+    /// Up to 8 adjacent lanes per output, each summing every lanes-th split.
+    Lanes,
 }
 
 /// Runs the command.
@@ -372,6 +388,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     }
     if let Some(b) = args.attn_buffering {
         reflex_kernels::set_attention_double_buffer(b == AttnBuffering::Double);
+    }
+    if let Some(c) = args.attn_combine {
+        reflex_kernels::set_attention_combine_lanes(c == AttnCombine::Lanes);
     }
     args.gemm_args.apply();
     let (setup, model) = match &args.random {
@@ -572,6 +591,7 @@ fn go<M: StreamingModel + 'static>(
         attn_partials_16bit: reflex_kernels::attention_partials_16bit(),
         attn_s_chains4: reflex_kernels::attention_s_chains4(),
         attn_double_buffer: reflex_kernels::attention_double_buffer(),
+        attn_combine_lanes: reflex_kernels::attention_combine_lanes(),
         gemm_cluster_reduce: reflex_kernels::gemm_cluster_reduce(),
         gemm_glu: reflex_kernels::gemm_glu(),
         gemm_ctas_per_sm: reflex_kernels::gemm_ctas_per_sm(),

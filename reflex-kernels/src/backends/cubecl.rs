@@ -891,6 +891,7 @@ fn attention(
             p.with_part16(crate::attention_partials_16bit())
                 .with_chains4(crate::attention_s_chains4())
                 .with_double_buffer(crate::attention_double_buffer())
+                .with_combine_lanes(crate::attention_combine_lanes())
         })
     {
         let out = empty_like(&q, vec![b, tq, h, hd], q.dtype);

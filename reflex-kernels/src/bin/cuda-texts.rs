@@ -46,12 +46,15 @@ fn gemm_cluster(
     (name.to_string(), plan.defines() + COMMON + GEMM)
 }
 
-/// The loop's attention (`TcAttentionPlan::pi0_expert`) with the kernel's variant switches.
+/// The loop's attention (`TcAttentionPlan::pi0_expert`) with the kernel's variant switches; the
+/// 16-bit-partial variants (the default's) with the combine over several lanes, the others with
+/// one lane per output, so both combines compile.
 fn pi0_attention(tk: usize, part16: bool, chains4: bool, db: bool) -> TcAttentionPlan {
     TcAttentionPlan::pi0_expert(tk, SMS * ATTN_CTAS_PER_SM)
         .with_part16(part16)
         .with_chains4(chains4)
         .with_double_buffer(db)
+        .with_combine_lanes(part16)
 }
 
 fn main() {

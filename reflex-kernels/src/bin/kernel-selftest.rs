@@ -846,6 +846,10 @@ impl Suite {
                     variant(false, true, false),
                 ),
                 ("double-buffered, f32 partials", variant(false, false, true)),
+                (
+                    "one-lane combine",
+                    one_lane_combine(|| variant(true, false, true)),
+                ),
             ];
             let qd: Vec<f32> = qv
                 .chunks((HEADS + 2) * HEAD_DIM)
@@ -1432,6 +1436,16 @@ fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T)
 }
 
 /// Runs `f` with the attention kernel's variant switches set, then restores them.
+/// `f` with the attention's combine at one lane per output (the earlier combine), the switch
+/// restored after.
+fn one_lane_combine<T>(f: impl FnOnce() -> T) -> T {
+    let was = reflex_kernels::attention_combine_lanes();
+    reflex_kernels::set_attention_combine_lanes(false);
+    let y = f();
+    reflex_kernels::set_attention_combine_lanes(was);
+    y
+}
+
 fn attention_variant<T>(part16: bool, chains4: bool, db: bool, f: impl FnOnce() -> T) -> T {
     let was = (
         reflex_kernels::attention_partials_16bit(),

@@ -14,14 +14,15 @@
 // element strides of q (QS0 QS1 QS2: batch, token, head) and of k and v (KS*, VS*), HAS_MASK,
 // MASK_T (its element type), MASK_BS (its batch stride, 0 = one mask for all), PER (keys per
 // split), SPLITS, F16 (0 = bf16), PART16 (1: the split partials are stored normalised in the
-// operand type, half the bytes of f32), CHAINS4 (1: S in four mma chains, not two). Head rows
-// must be 16-byte aligned (the host checks).
+// operand type, half the bytes of f32), CHAINS4 (1: S in four mma chains, not two), CLANES (the
+// combine's lanes per output: 1, 2, 4 or 8). Head rows must be 16-byte aligned (the host checks).
 
 #if !defined(HD) || !defined(HDP) || !defined(G) || !defined(TQ) || !defined(TK) || \
     !defined(KVH) || !defined(BATCH) || !defined(QS0) || !defined(QS1) || !defined(QS2) || \
     !defined(KS0) || !defined(KS1) || !defined(KS2) || !defined(VS0) || !defined(VS1) || \
     !defined(VS2) || !defined(HAS_MASK) || !defined(MASK_T) || !defined(MASK_BS) || \
-    !defined(PER) || !defined(SPLITS) || !defined(F16) || !defined(PART16) || !defined(CHAINS4)
+    !defined(PER) || !defined(SPLITS) || !defined(F16) || !defined(PART16) || !defined(CHAINS4) || \
+    !defined(CLANES)
 #error "attention_tc.cu: the host defines every parameter (tc_plan.rs)"
 #endif
 
@@ -34,6 +35,7 @@
 #define MASKED (-2.3819763e38f)
 
 static_assert(HD % 8 == 0 && HDP % 64 == 0 && HDP >= HD, "16-byte head rows, 128-byte tile rows");
+static_assert(CLANES == 1 || CLANES == 2 || CLANES == 4 || CLANES == 8, "combine lanes divide a warp");
 static_assert(BR * HDP * 2 + 2 * KT * HDP * 2 <= 48 * 1024, "static shared memory");
 
 __device__ __forceinline__ u32 swz(u32 r, u32 c) { return c ^ (r & 7); }
@@ -427,12 +429,19 @@ extern "C" __global__ void __launch_bounds__(128)
 }
 #endif  // HDP >= 128
 
-// Merges the SPLITS partials: one thread per (batch·KVH, row, 4 head-dim elements).
+// Merges the SPLITS partials: CLANES adjacent lanes per (batch·KVH, row, 4 head-dim elements),
+// lane l taking splits l, l + CLANES, ..., then a butterfly over the lanes. With one lane per
+// output (CLANES = 1, the earlier combine, bit for bit) the grid holds a tenth of an H100's
+// threads and each walks every split: 6.9 µs for Pi0 N=10's 36.
 extern "C" __global__ void __launch_bounds__(256)
     reflex_attn_combine(float* __restrict__ part, u16* __restrict__ out) {
     const size_t bkhs = (size_t)BATCH * KVH;
-    const size_t quad = (size_t)blockIdx.x * 256 + threadIdx.x;
-    if (quad >= bkhs * ROWS * (HD / 4)) return;
+    const size_t gid = (size_t)blockIdx.x * 256 + threadIdx.x;
+    const size_t quads = bkhs * ROWS * (HD / 4);
+    // Lanes past the last output still join the shuffles (full-warp masks), on output 0's data.
+    const bool live = gid / CLANES < quads;
+    const size_t quad = live ? gid / CLANES : 0;
+    const int lane = (int)(gid % CLANES);
     const size_t prow = quad / (HD / 4);
     const u32 d = (u32)(quad % (HD / 4)) * 4;
     const float* ml = part_ml(part, bkhs);
@@ -440,10 +449,13 @@ extern "C" __global__ void __launch_bounds__(256)
     // time, the combine took 4.4 µs for 8 splits on an H100 (load latency, not bandwidth).
     float mmax = START_MAX;
 #pragma unroll 8
-    for (int s = 0; s < SPLITS; ++s) mmax = fmaxf(mmax, ml[((size_t)s * bkhs * ROWS + prow) * 2]);
+    for (int s = lane; s < SPLITS; s += CLANES)
+        mmax = fmaxf(mmax, ml[((size_t)s * bkhs * ROWS + prow) * 2]);
+#pragma unroll
+    for (int o = CLANES / 2; o > 0; o >>= 1) mmax = fmaxf(mmax, __shfl_xor_sync(0xffffffffu, mmax, o));
     float sum = 0.f, a0 = 0.f, a1 = 0.f, a2 = 0.f, a3 = 0.f;
 #pragma unroll 8
-    for (int s = 0; s < SPLITS; ++s) {
+    for (int s = lane; s < SPLITS; s += CLANES) {
         const size_t r = (size_t)s * bkhs * ROWS + prow;
         const float e = __expf(ml[r * 2] - mmax);
 #if PART16
@@ -467,6 +479,15 @@ extern "C" __global__ void __launch_bounds__(256)
         a3 += o.w * w;
 #endif
     }
+#pragma unroll
+    for (int o = CLANES / 2; o > 0; o >>= 1) {
+        sum += __shfl_xor_sync(0xffffffffu, sum, o);
+        a0 += __shfl_xor_sync(0xffffffffu, a0, o);
+        a1 += __shfl_xor_sync(0xffffffffu, a1, o);
+        a2 += __shfl_xor_sync(0xffffffffu, a2, o);
+        a3 += __shfl_xor_sync(0xffffffffu, a3, o);
+    }
+    if (!live || lane != 0) return;
     const float inv = 1.f / sum;
     const u32 bkh = (u32)(prow / ROWS), row = (u32)(prow % ROWS);
     const u32 b = bkh / KVH, kh = bkh % KVH, tq = row / G, head = kh * G + row % G;
