@@ -53,8 +53,9 @@
 #                     run is the ratios' base; pi0_n10 is pi0 without the sweep, pi0_mk240 /
 #                     pi0_mk480 N=10 with attention splits of >= 240 / 480 keys, pi0_n1_c4 / pi0_c4
 #                     N=1 / N=10 with the attention's scores in four mma chains, pi0_ctas1 /
-#                     pi0_n1_ctas1 with the attention planner at 1 CTA per SM, pi0_n1_cs / pi0_cs
-#                     with the one-lane attention combine)
+#                     pi0_n1_ctas1 with the attention planner at 1 CTA per SM, pi0_n1_lanes /
+#                     pi0_lanes with the attention combine over lanes, pi0_n1_cs / pi0_cs with one
+#                     lane, the default)
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
@@ -342,8 +343,12 @@ run_spec() {
         # encode's attention plans change too (fewer splits).
         pi0_ctas1) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-ctas-per-sm 1" ;;
         pi0_n1_ctas1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-ctas-per-sm 1" ;;
-        # pi0_n1 / pi0 at N=10 with the earlier attention combine (one thread per output walks
-        # every split; the default spreads them over up to 8 lanes).
+        # pi0_n1 / pi0 at N=10 with the attention combine's splits spread over up to 8 lanes per
+        # output (--attn-combine lanes), and with one thread per output walking every split
+        # (single: the default again since 2026-12-22; the _cs runs of that day measured it
+        # against the first lanes kernel, then the default).
+        pi0_n1_lanes) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-combine lanes" ;;
+        pi0_lanes) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-combine lanes" ;;
         pi0_n1_cs) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-combine single" ;;
         pi0_cs) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-combine single" ;;
         # pi0 at N=10 without the N sweep (the ab stage's N=10 baseline: shorter than pi0).

@@ -14,7 +14,7 @@ static ATTN_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_CTA
 static CUBLASLT_MIN_ROWS: AtomicUsize = AtomicUsize::new(crate::CUBLASLT_MIN_ROWS);
 static ATTN_PART16: AtomicBool = AtomicBool::new(true);
 static ATTN_CHAINS4: AtomicBool = AtomicBool::new(false);
-static ATTN_COMBINE_LANES: AtomicBool = AtomicBool::new(true);
+static ATTN_COMBINE_LANES: AtomicBool = AtomicBool::new(false);
 static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(true);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
@@ -123,10 +123,12 @@ pub fn attention_s_chains4() -> bool {
 }
 
 /// Whether the tensor-core attention's combine spreads each output's key splits over several
-/// adjacent lanes (on by default: up to 8 lanes, each summing at least 4 splits, then a shuffle
-/// butterfly; [`TcAttentionPlan::with_combine_lanes`](crate::tc_plan::TcAttentionPlan::with_combine_lanes))
-/// rather than one thread walking every split. The f32 sum order changes with it. An A/B knob
-/// (`reflex bench --attn-combine single`).
+/// adjacent lanes (up to 8, each summing at least 4 splits, then a shuffle butterfly;
+/// [`TcAttentionPlan::with_combine_lanes`](crate::tc_plan::TcAttentionPlan::with_combine_lanes))
+/// rather than one thread walking every split. Off by default: its first form measured 1.025×
+/// slower on Pi0 N=1's loop and 1.006× faster on N=10's (H100, 2026-12-22); the current form
+/// (unrolled loads) is not yet measured. The f32 sum order changes with it. An A/B knob
+/// (`reflex bench --attn-combine lanes`).
 pub fn set_attention_combine_lanes(enabled: bool) {
     ATTN_COMBINE_LANES.store(enabled, Ordering::Relaxed);
 }

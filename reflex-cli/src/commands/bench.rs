@@ -94,8 +94,8 @@ pub struct BenchArgs {
     #[arg(long, value_enum)]
     pub attn_buffering: Option<AttnBuffering>,
     /// The tensor-core attention's combine: each output's key splits spread over `lanes` (up to
-    /// 8 adjacent lanes, then a shuffle sum) or walked by a `single` thread (the earlier combine).
-    /// Default: the library's (`reflex_kernels::attention_combine_lanes`). An A/B knob.
+    /// 8 adjacent lanes, then a shuffle sum) or walked by a `single` thread. Default: the
+    /// library's (`reflex_kernels::attention_combine_lanes`, single). An A/B knob.
     #[arg(long, value_enum)]
     pub attn_combine: Option<AttnCombine>,
     /// The tensor-core GEMM's A/B knobs.

@@ -847,8 +847,8 @@ impl Suite {
                 ),
                 ("double-buffered, f32 partials", variant(false, false, true)),
                 (
-                    "one-lane combine",
-                    one_lane_combine(|| variant(true, false, true)),
+                    "combine over lanes",
+                    combine_lanes(|| variant(true, false, true)),
                 ),
             ];
             let qd: Vec<f32> = qv
@@ -1436,11 +1436,11 @@ fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T)
 }
 
 /// Runs `f` with the attention kernel's variant switches set, then restores them.
-/// `f` with the attention's combine at one lane per output (the earlier combine), the switch
-/// restored after.
-fn one_lane_combine<T>(f: impl FnOnce() -> T) -> T {
+/// `f` with the attention's combine spreading each output's splits over lanes (off by
+/// default), the switch restored after.
+fn combine_lanes<T>(f: impl FnOnce() -> T) -> T {
     let was = reflex_kernels::attention_combine_lanes();
-    reflex_kernels::set_attention_combine_lanes(false);
+    reflex_kernels::set_attention_combine_lanes(true);
     let y = f();
     reflex_kernels::set_attention_combine_lanes(was);
     y

@@ -446,16 +446,23 @@ extern "C" __global__ void __launch_bounds__(256)
     const u32 d = (u32)(quad % (HD / 4)) * 4;
     const float* ml = part_ml(part, bkhs);
     // Unrolled so that a thread's loads of several splits are in flight at once: one split at a
-    // time, the combine took 4.4 µs for 8 splits on an H100 (load latency, not bandwidth).
+    // time, the combine took 4.4 µs for 8 splits on an H100 (load latency, not bandwidth). Hence a
+    // trip count known at compile time: a loop from `lane` in steps of CLANES took 3.2 µs with 2
+    // lanes for Pi0 N=1's 8 splits against 1.9 µs with one (H100), likely for want of unrolling.
+    constexpr int PER_LANE = (SPLITS + CLANES - 1) / CLANES;
     float mmax = START_MAX;
 #pragma unroll 8
-    for (int s = lane; s < SPLITS; s += CLANES)
-        mmax = fmaxf(mmax, ml[((size_t)s * bkhs * ROWS + prow) * 2]);
+    for (int i = 0; i < PER_LANE; ++i) {
+        const int s = i * CLANES + lane;
+        if (s < SPLITS) mmax = fmaxf(mmax, ml[((size_t)s * bkhs * ROWS + prow) * 2]);
+    }
 #pragma unroll
     for (int o = CLANES / 2; o > 0; o >>= 1) mmax = fmaxf(mmax, __shfl_xor_sync(0xffffffffu, mmax, o));
     float sum = 0.f, a0 = 0.f, a1 = 0.f, a2 = 0.f, a3 = 0.f;
 #pragma unroll 8
-    for (int s = lane; s < SPLITS; s += CLANES) {
+    for (int i = 0; i < PER_LANE; ++i) {
+        const int s = i * CLANES + lane;
+        if (s >= SPLITS) continue;
         const size_t r = (size_t)s * bkhs * ROWS + prow;
         const float e = __expf(ml[r * 2] - mmax);
 #if PART16
