@@ -12,18 +12,11 @@ so the card's drift falls on all of them alike; only runs of the same call compa
 
 import glob
 import json
-import math
 import os
 import re
 import sys
 
-
-def num(x):
-    try:
-        v = float(x)
-        return v if math.isfinite(v) else None
-    except (TypeError, ValueError):
-        return None
+from table import num
 
 
 def reflex_row(path):

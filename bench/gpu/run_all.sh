@@ -75,6 +75,8 @@
 #                     read-back ("An error happened during execution") and reflex bench
 #                     segfaulted; the same binaries without it passed. Cause not established.
 #   BIN=/tmp/reflex-bin  STASH=.gpu-out (empty: no copy)  GPU_INDEX=0  MEM_POLL_MS=200
+#   TAR_OUT=1         at the end, $OUT/00-all.tgz holds every file under $OUT (the device tool
+#                     returns only the first files by name; 0: no archive)
 #   BUNDLE=.gpu/bundle.tar.xz   the binaries to unpack into BIN (a second build: pack.sh with
 #                     DEST=.gpu-next, then BUNDLE=.gpu-next/bundle.tar.xz BIN=/tmp/reflex-bin-next)
 set -u
@@ -357,8 +359,20 @@ run_spec() {
     esac
 }
 
+# bench_step NAME CHUNKS: `reflex bench` of the run that run_spec last set (want, args, envs) as
+# step NAME, --chunks CHUNKS, its report in $OUT/NAME.json; skipped when the budget is spent.
+bench_step() {
+    local t
+    t=$(allot "$want")
+    if [ "$t" = 0 ]; then skip "$1" budget; return 0; fi
+    # shellcheck disable=SC2086 # args are lists of flags
+    step "$1" "$t" env $envs "$BIN/reflex" bench $args --device cuda --text-tokens 48 \
+        --chunks "$2" --warmup "$RX_WARMUP" --sweep-chunks "$RX_SWEEP" --sim-seconds 10 \
+        $RX_EXTRA --json "$OUT/$1.json"
+}
+
 stage_reflex() {
-    local r t want args envs
+    local r want args envs
     if [ ! -x "$BIN/reflex" ]; then
         for r in $REFLEX_RUNS; do skip "reflex_$r" "no $BIN/reflex"; done
         return 0
@@ -366,12 +380,7 @@ stage_reflex() {
     "$BIN/reflex" --version > "$OUT/reflex_version.txt" 2>&1
     for r in $REFLEX_RUNS; do
         run_spec "$r" || { skip "reflex_$r" "unknown run (see run_spec in run_all.sh)"; continue; }
-        t=$(allot "$want")
-        if [ "$t" = 0 ]; then skip "reflex_$r" budget; continue; fi
-        # shellcheck disable=SC2086 # args are lists of flags
-        step "reflex_$r" "$t" env $envs "$BIN/reflex" bench $args --device cuda --text-tokens 48 \
-            --chunks "$RX_CHUNKS" --warmup "$RX_WARMUP" --sweep-chunks "$RX_SWEEP" --sim-seconds 10 \
-            $RX_EXTRA --json "$OUT/reflex_$r.json"
+        bench_step "reflex_$r" "$RX_CHUNKS"
     done
     # cubecl's autotune cache (target/environment under the repo root): its size says whether
     # later runs could reuse it.
@@ -383,17 +392,12 @@ stage_reflex() {
 # so the card's drift falls on every run alike -> ab_<run>_<round>.json, and ab_table.py's
 # $OUT/ab.md (each run's loop, act and chunk per round, and its ratio to the first run).
 stage_ab() {
-    local r k t want args envs
+    local r k want args envs
     if [ ! -x "$BIN/reflex" ]; then skip ab "no $BIN/reflex"; return 0; fi
     for k in $(seq 1 "$AB_ROUNDS"); do
         for r in $AB_RUNS; do
             run_spec "$r" || { skip "ab_${r}_$k" "unknown run (see run_spec in run_all.sh)"; continue; }
-            t=$(allot "$want")
-            if [ "$t" = 0 ]; then skip "ab_${r}_$k" budget; continue; fi
-            # shellcheck disable=SC2086 # args are lists of flags
-            step "ab_${r}_$k" "$t" env $envs "$BIN/reflex" bench $args --device cuda --text-tokens 48 \
-                --chunks "$AB_CHUNKS" --warmup "$RX_WARMUP" --sweep-chunks "$RX_SWEEP" --sim-seconds 10 \
-                $RX_EXTRA --json "$OUT/ab_${r}_$k.json"
+            bench_step "ab_${r}_$k" "$AB_CHUNKS"
         done
     done
     # shellcheck disable=SC2086 # a list of run names
@@ -594,3 +598,8 @@ for f in "$OUT"/selftest_tiny.txt "$OUT"/selftest_pi0.txt; do [ -s "$f" ] && gre
 for f in "$OUT"/ab*.md; do [ -s "$f" ] && { echo; echo "-- ${f##*/}:"; cat "$f"; }; done
 [ -s "$OUT/table.md" ] && { echo; cat "$OUT/table.md"; }
 log "done in $(( $(date +%s) - START ))s"
+# The device tool returns only the first few files under $OUT by name: one archive of them all,
+# named to sort first (TAR_OUT=0: none).
+if [ "${TAR_OUT:-1}" = 1 ]; then
+    tar -czf "/tmp/00-all.$$.tgz" --exclude=00-all.tgz -C "$OUT" . && mv "/tmp/00-all.$$.tgz" "$OUT/00-all.tgz"
+fi
