@@ -8,7 +8,7 @@
 #   kernels  kernel-selftest --quick, kernel-bench, kernels_torch.py, combine.py -> kernels.md
 #   selftest reflex selftest --device cuda: tiny PI0/PI0.5/SmolVLA, then full-size PI0, vs the CPU oracle
 #   reflex   reflex bench --random pi0 (N=10, sweep 1,10), pi05, smolvla (N=1), then pi0_n1, pi0_f32
-#   ab       AB_RUNS (run names as in REFLEX_RUNS) interleaved for AB_ROUNDS rounds -> ab.md.
+#   ab       AB_RUNS (run names as in REFLEX_RUNS) interleaved for AB_ROUNDS rounds -> $AB_OUT (ab.md).
 #            Not in the default stages
 #   lerobot  lerobot_peer.py eager bf16: pi0, pi05, smolvla, pi0_n10 (20 images + 480 text tokens), one process each
 #   profile  ncu over one Reflex chunk (reflex bench --profile-chunk): each kernel's GPU time, Pi0
@@ -332,7 +332,7 @@ run_spec() {
         pi0_pf) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer" ;;
         pi05_pf) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
         smolvla_pf) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
-        # Pi0 N=10 with attention splits of at least 240 / 480 keys (24 / 12 splits of the
+        # Pi0 N=10 with attention splits of at least 240 / 480 keys (23 / 11 splits of the
         # 5,651 keys instead of the planner's 36): the N=10 split count's A/B beside pi0_mk320.
         pi0_mk240) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 240" ;;
         pi0_mk480) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 480" ;;
@@ -595,7 +595,9 @@ if [ -f "$OUT/kernel_selftest.txt" ]; then
 fi
 [ -s "$OUT/kernels.md" ] && { echo "-- kernels.md:"; cat "$OUT/kernels.md"; }
 for f in "$OUT"/selftest_tiny.txt "$OUT"/selftest_pi0.txt; do [ -s "$f" ] && grep "^|" "$f"; done
-for f in "$OUT"/ab*.md; do [ -s "$f" ] && { echo; echo "-- ${f##*/}:"; cat "$f"; }; done
+for f in "$OUT"/*.md; do
+    case ${f##*/} in ab*.md|"$AB_OUT") [ -s "$f" ] && { echo; echo "-- ${f##*/}:"; cat "$f"; } ;; esac
+done
 [ -s "$OUT/table.md" ] && { echo; cat "$OUT/table.md"; }
 log "done in $(( $(date +%s) - START ))s"
 # The device tool returns only the first few files under $OUT by name: one archive of them all,

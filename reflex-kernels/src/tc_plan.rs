@@ -686,12 +686,18 @@ mod tests {
         assert_eq!(lanes(611, true), (8, 2));
         assert_eq!(lanes(5651, false), (36, 1));
         assert_eq!(lanes(40, true), (1, 1));
-        for tk in [17, 64, 200, 611, 1200, 2500, 5651, 20_000] {
+        assert_eq!(lanes(2291, true), (29, 4));
+        for tk in [17, 64, 200, 611, 1200, 2291, 2500, 5651, 20_000] {
             let p = pi0_attention(tk).with_combine_lanes(true);
             let l = p.combine_lanes;
             assert!(l.is_power_of_two() && l <= ATTN_COMBINE_MAX_LANES, "{p:?}");
             assert!(
                 l == 1 || p.splits >= l * ATTN_COMBINE_SPLITS_PER_LANE,
+                "{p:?}"
+            );
+            // The most lanes the rule allows: doubling would leave a lane too few splits.
+            assert!(
+                l == ATTN_COMBINE_MAX_LANES || p.splits < 2 * l * ATTN_COMBINE_SPLITS_PER_LANE,
                 "{p:?}"
             );
             // Every (row, 4 head-dim elements) output has its lanes inside the grid.

@@ -1435,7 +1435,6 @@ fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T)
     y
 }
 
-/// Runs `f` with the attention kernel's variant switches set, then restores them.
 /// `f` with the attention's combine spreading each output's splits over lanes (off by
 /// default), the switch restored after.
 fn combine_lanes<T>(f: impl FnOnce() -> T) -> T {
@@ -1446,6 +1445,7 @@ fn combine_lanes<T>(f: impl FnOnce() -> T) -> T {
     y
 }
 
+/// Runs `f` with the attention kernel's variant switches set, then restores them.
 fn attention_variant<T>(part16: bool, chains4: bool, db: bool, f: impl FnOnce() -> T) -> T {
     let was = (
         reflex_kernels::attention_partials_16bit(),
