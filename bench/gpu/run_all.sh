@@ -255,106 +255,112 @@ stage_kernels() {
     stash
 }
 
+# Pi0's run families for run_spec, each with extra bench flags $*: N=1, N=10 alone, and N=10
+# with the N sweep 1,10.
+spec_n1() { want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 $*"; }
+spec_n10() { want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 $*"; }
+spec_sweep() { want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 $*"; }
+
 # run_spec RUN: set want (its timeout), args (reflex bench flags) and envs (env assignments) for
 # a named run; returns 1 for an unknown one. The reflex and ab stages share it.
 run_spec() {
     envs=""
     case $1 in
-        pi0) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10" ;;
+        pi0) spec_sweep ;;
         pi05) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1" ;;
         smolvla) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1" ;;
-        pi0_n1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
+        pi0_n1) spec_n1 ;;
         pi0_f32) want=$T_PI0_F32; args="--random pi0 --dtype f32 --window 1 --windows 1" ;;
         # The same as pi0_n1 with reflex-kernels' plain burn ops: fused vs unfused.
-        pi0_unfused) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --unfused" ;;
+        pi0_unfused) spec_n1 --unfused ;;
         # The same as pi0_n1 / pi0 without the tensor-core GEMM and attention: their A/B.
-        pi0_n1_notc) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-tensor-cores" ;;
-        pi0_notc) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --no-tensor-cores" ;;
+        pi0_n1_notc) spec_n1 --no-tensor-cores ;;
+        pi0_notc) spec_sweep --no-tensor-cores ;;
         # The same as pi0_n1 with the loop run op by op instead of replayed as a CUDA graph.
-        pi0_nocapture) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture" ;;
+        pi0_nocapture) spec_n1 --no-capture ;;
         # The same as pi0_n1 with every frame encode run op by op instead of replayed as a
         # CUDA graph (bench's default on cuda since 2026-12-13): the encode graph's A/B.
-        pi0_n1_nocapobs) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-capture-observe" ;;
+        pi0_n1_nocapobs) spec_n1 --no-capture-observe ;;
         # The same as pi0_n1 / pi0 with every projection on reflex-kernels' tensor-core GEMM
         # instead of cuBLASLt (the default where libcublasLt and CUPTI load): the GEMM A/B.
-        pi0_n1_nocublas) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --no-cublaslt" ;;
-        pi0_nocublas) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --no-cublaslt" ;;
+        pi0_n1_nocublas) spec_n1 --no-cublaslt ;;
+        pi0_nocublas) spec_sweep --no-cublaslt ;;
         # The N=10 chunk with the attention planner set for 3 resident CTAs per SM (the plan
         # before it knew the kernel fits 2): the planner's A/B against pi0.
-        pi0_ctas3) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-ctas-per-sm 3" ;;
+        pi0_ctas3) spec_n10 --attn-ctas-per-sm 3 ;;
         # pi0_n1 with attention key splits of at least 32 / 16 keys (default 64, which
         # leaves N=1's 8 splits x 7 row blocks on 56 of 132 SMs): the split planner's A/B.
-        pi0_n1_mk32) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-min-keys 32" ;;
-        pi0_n1_mk16) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-min-keys 16" ;;
+        pi0_n1_mk32) spec_n1 --attn-min-keys 32 ;;
+        pi0_n1_mk16) spec_n1 --attn-min-keys 16 ;;
         # pi0_n1 with CUPTI left attached after cuBLASLt's stream probe (default: detached
         # with cuptiFinalize): the detach's A/B.
-        pi0_n1_cupti) want=$T_PI0_N1; envs="REFLEX_CUPTI_FINALIZE=0"; args="--random pi0 --dtype bf16 --window 1 --windows 1" ;;
+        pi0_n1_cupti) envs="REFLEX_CUPTI_FINALIZE=0"; spec_n1 ;;
         # pi0_n1 / pi0 with every projection on cuBLASLt, the expert's 50-51 rows included
         # (the default since 2026-12-22; these runs now repeat the default), and pi0_n1_r65
         # with the earlier rule (cuBLASLt from 65 rows, the expert on the tensor-core GEMM).
-        pi0_n1_lt1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 1" ;;
-        pi0_n1_r65) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --cublaslt-min-rows 65" ;;
-        pi0_lt1) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --cublaslt-min-rows 1" ;;
+        pi0_n1_lt1) spec_n1 --cublaslt-min-rows 1 ;;
+        pi0_n1_r65) spec_n1 --cublaslt-min-rows 65 ;;
+        pi0_lt1) spec_sweep --cublaslt-min-rows 1 ;;
         # pi0_n1 / pi0 on the previous attention kernel (single-buffered, f32 split partials;
         # the default since 2026-12-14 is double-buffered with bf16 partials), and pi0 on the
         # double-buffered kernel with f32 partials: the attention's A/B.
-        pi0_n1_sb) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-buffering single --attn-partials f32" ;;
-        pi0_sb) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-buffering single --attn-partials f32" ;;
-        pi0_p32) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --attn-partials f32" ;;
+        pi0_n1_sb) spec_n1 --attn-buffering single --attn-partials f32 ;;
+        pi0_sb) spec_sweep --attn-buffering single --attn-partials f32 ;;
+        pi0_p32) spec_sweep --attn-partials f32 ;;
         # pi0_n1 with the GEMM's K splits summed in a thread-block cluster (no reduce kernel),
         # then also the GLU in the gate/up epilogue, then also splits for 2 CTAs per SM; pi0
         # with the first two; pi0 at N=10 with attention splits of >= 320 keys (about one
         # CTA per SM, half the partials): the GEMM's and the split planner's A/B.
-        pi0_n1_cl) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster" ;;
-        pi0_n1_glu) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster --gemm-glu fused" ;;
-        pi0_n1_cl2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-reduce cluster --gemm-glu fused --gemm-ctas-per-sm 2" ;;
-        pi0_glu) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --gemm-reduce cluster --gemm-glu fused" ;;
-        pi0_mk320) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 320" ;;
+        pi0_n1_cl) spec_n1 --gemm-reduce cluster ;;
+        pi0_n1_glu) spec_n1 --gemm-reduce cluster --gemm-glu fused ;;
+        pi0_n1_cl2) spec_n1 --gemm-reduce cluster --gemm-glu fused --gemm-ctas-per-sm 2 ;;
+        pi0_glu) spec_sweep --gemm-reduce cluster --gemm-glu fused ;;
+        pi0_mk320) spec_n10 --attn-min-keys 320 ;;
         # pi0_n1 / pi0 / pi05 / smolvla with the L2 prefetch in the loop (after each QKV
         # projection, the rest of the layer and the next QKV; default off), pi0_n1 warming
         # only the output projection and gate/up, pi0 with the next layer's K/V too: the
         # prefetch's A/B.
-        pi0_n1_pf) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
-        pi0_n1_pfattn) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --l2-prefetch attention" ;;
-        pi0_pfkv) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer-kv" ;;
+        pi0_n1_pf) spec_n1 --l2-prefetch layer ;;
+        pi0_n1_pfattn) spec_n1 --l2-prefetch attention ;;
+        pi0_pfkv) spec_sweep --l2-prefetch layer-kv ;;
         # pi0_n1 with the GEMM's split planner aiming at 2 / 4 CTAs per SM (default 1) and the
         # reduce kernel: more K splits, so more weight bytes in flight per SM (gate/up splits
         # in 2 / 4, down in 16), for one more reduce launch (gate/up); pi0_n1_pfg2 adds the
         # prefetch.
-        pi0_n1_g2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2" ;;
-        pi0_n1_g4) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 4" ;;
+        pi0_n1_g2) spec_n1 --gemm-ctas-per-sm 2 ;;
+        pi0_n1_g4) spec_n1 --gemm-ctas-per-sm 4 ;;
         # pi0_n1 with only the GLU in gate/up's epilogue (gate/up has no split at 51 rows, so
         # no cluster is needed): one GLU launch fewer per layer step. Since 2026-12-22 this
         # also moves the expert's gate/up off cuBLASLt onto the tensor-core GEMM (the other
-        # projections stay on cuBLASLt), a combination not yet measured.
-        pi0_n1_glu1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-glu fused" ;;
-        pi0_n1_pfg2) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --gemm-ctas-per-sm 2 --l2-prefetch layer" ;;
-        pi0_pf) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 1,10 --l2-prefetch layer" ;;
+        # projections stay on cuBLASLt): 1.005x slower than the default (H100, 2026-12-22).
+        pi0_n1_glu1) spec_n1 --gemm-glu fused ;;
+        pi0_n1_pfg2) spec_n1 --gemm-ctas-per-sm 2 --l2-prefetch layer ;;
+        pi0_pf) spec_sweep --l2-prefetch layer ;;
         pi05_pf) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
         smolvla_pf) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
         # Pi0 N=10 with attention splits of at least 240 / 480 keys (23 / 11 splits of the
         # 5,651 keys instead of the planner's 36): the N=10 split count's A/B beside pi0_mk320.
-        pi0_mk240) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 240" ;;
-        pi0_mk480) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-min-keys 480" ;;
+        pi0_mk240) spec_n10 --attn-min-keys 240 ;;
+        pi0_mk480) spec_n10 --attn-min-keys 480 ;;
         # pi0_n1 / pi0 at N=10 with the attention's scores in four mma chains instead of two
         # (--attn-s-chains4: more registers, a shorter dependent chain per 16-key tile).
-        pi0_n1_c4) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-s-chains4" ;;
-        pi0_c4) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-s-chains4" ;;
+        pi0_n1_c4) spec_n1 --attn-s-chains4 ;;
+        pi0_c4) spec_n10 --attn-s-chains4 ;;
         # The attention planner filling one wave of 1 CTA per SM instead of 2: N=10's loop gets
         # 18 key splits instead of 36, N=1's stays at 8 (611 keys, >= 64 per split); the frame
         # encode's attention plans change too (fewer splits).
-        pi0_ctas1) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-ctas-per-sm 1" ;;
-        pi0_n1_ctas1) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-ctas-per-sm 1" ;;
+        pi0_ctas1) spec_n10 --attn-ctas-per-sm 1 ;;
+        pi0_n1_ctas1) spec_n1 --attn-ctas-per-sm 1 ;;
         # pi0_n1 / pi0 at N=10 with the attention combine's splits spread over up to 8 lanes per
         # output (--attn-combine lanes), and with one thread per output walking every split
         # (single: the default again since 2026-12-22; the _cs runs of that day measured it
         # against the first lanes kernel, then the default).
-        pi0_n1_lanes) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-combine lanes" ;;
-        pi0_lanes) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-combine lanes" ;;
-        pi0_n1_cs) want=$T_PI0_N1; args="--random pi0 --dtype bf16 --window 1 --windows 1 --attn-combine single" ;;
-        pi0_cs) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10 --attn-combine single" ;;
+        pi0_n1_lanes) spec_n1 --attn-combine lanes ;;
+        pi0_lanes) spec_n10 --attn-combine lanes ;;
+        pi0_n1_cs) spec_n1 --attn-combine single ;;
+        pi0_cs) spec_n10 --attn-combine single ;;
         # pi0 at N=10 without the N sweep (the ab stage's N=10 baseline: shorter than pi0).
-        pi0_n10) want=$T_PI0; args="--random pi0 --dtype bf16 --window 10 --windows 10" ;;
+        pi0_n10) spec_n10 ;;
         *) return 1 ;;
     esac
 }

@@ -89,7 +89,8 @@ pub const CUBLASLT_MIN_ROWS: usize = 1;
 
 /// Most rows the GLU epilogue ([`linear_glu`]) takes even where cuBLASLt would run the
 /// projection: the tensor-core GEMM's skinny tile (the expert's 50-51 rows), where one launch
-/// and one `[M, 2·H]` round trip fewer paid (bench/gpu/RESULTS.md §0000000000). Wider gate/ups
+/// and one `[M, 2·H]` round trip fewer paid under the earlier 65-row rule (bench/gpu/RESULTS.md
+/// §0000000000); against cuBLASLt's gate/up it is 1.005× slower (§00000000000). Wider gate/ups
 /// stay on cuBLASLt, which beats the tensor-core GEMM there.
 pub const GLU_EPILOGUE_MAX_ROWS: usize = crate::tc_plan::TcTile::SKINNY.bm;
 

@@ -111,8 +111,9 @@ pub fn attention_partials_16bit() -> bool {
 }
 
 /// Whether the tensor-core attention accumulates each tile's scores in four independent mma
-/// chains instead of two (off by default; more registers, less waiting on mma latency). An A/B
-/// knob (`reflex bench --attn-s-chains4`); the scores' f32 sum order changes with it.
+/// chains instead of two (off by default; more registers, less waiting on mma latency: 0.1-0.3%
+/// faster loops at Pi0 N=1 and N=10, H100, 2026-12-22). An A/B knob (`reflex bench
+/// --attn-s-chains4`); the scores' f32 sum order changes with it.
 pub fn set_attention_s_chains4(enabled: bool) {
     ATTN_CHAINS4.store(enabled, Ordering::Relaxed);
 }
@@ -171,7 +172,8 @@ pub fn gemm_cluster_reduce() -> bool {
 /// [`set_gemm_cluster_reduce`] on. On, skinny gate/ups ([`crate::GLU_EPILOGUE_MAX_ROWS`] rows)
 /// take the tensor-core GEMM even where cuBLASLt would run them. An A/B knob (`reflex bench
 /// --gemm-glu`): under the earlier 65-row cuBLASLt rule it made Pi0 N=1's loop 1.019× faster
-/// (H100, 2026-12-22), cuBLASLt for every row 1.023×; the two together are not measured yet.
+/// (H100, 2026-12-22), cuBLASLt for every row 1.023×; together (the skinny gate/up off cuBLASLt
+/// for the epilogue) 1.005× slower than cuBLASLt alone.
 pub fn set_gemm_glu(enabled: bool) {
     GEMM_GLU.store(enabled, Ordering::Relaxed);
 }

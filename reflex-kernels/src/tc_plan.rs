@@ -262,8 +262,10 @@ pub const ATTN_KEYS: usize = 16;
 pub const ATTN_MIN_KEYS_PER_SPLIT: usize = 64;
 /// Attention CTAs resident per multiprocessor: the pipelined kernel's 219 registers × 128 threads
 /// leave room for 2 (3 would need `__launch_bounds__(128, 3)`, which spills 200 bytes). The
-/// split count fills one wave of these slots and never spills into a second one. The default of
-/// [`crate::attention_ctas_per_sm`], which the CUDA launch passes on as `slots`.
+/// split count fills one wave of these slots and never spills into a second one; half the
+/// splits at Pi0 N=10 (1 per SM, or at least 320 keys each) made the loop 1.06-1.08× slower
+/// (H100, 2026-12-22). The default of [`crate::attention_ctas_per_sm`], which the CUDA launch
+/// passes on as `slots`.
 pub const ATTN_CTAS_PER_SM: usize = 2;
 
 /// One attention problem as `attention_tc.cu` runs it: `q` `[B, Tq, H, hd]`, `k`/`v`
