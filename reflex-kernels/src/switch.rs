@@ -15,6 +15,7 @@ static CUBLASLT_MIN_ROWS: AtomicUsize = AtomicUsize::new(crate::CUBLASLT_MIN_ROW
 static ATTN_PART16: AtomicBool = AtomicBool::new(true);
 static ATTN_CHAINS4: AtomicBool = AtomicBool::new(false);
 static ATTN_COMBINE_LANES: AtomicBool = AtomicBool::new(false);
+static ATTN_KV_PREFETCH: AtomicBool = AtomicBool::new(false);
 static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(true);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
@@ -137,6 +138,20 @@ pub fn set_attention_combine_lanes(enabled: bool) {
 /// Whether the combine spreads splits over lanes (see [`set_attention_combine_lanes`]).
 pub fn attention_combine_lanes() -> bool {
     ATTN_COMBINE_LANES.load(Ordering::Relaxed)
+}
+
+/// Whether each tensor-core attention CTA first asks L2 for its share of its key split's K and V
+/// past the first tile (`prefetch.global.L2`, one line per thread; the split's row-block CTAs
+/// share the lines), so that the tiles' copies, each issued one tile ahead, wait on L2 rather
+/// than HBM. Off by default until measured. The bits do not change. An A/B knob (`reflex bench
+/// --attn-kv-prefetch on`).
+pub fn set_attention_kv_prefetch(enabled: bool) {
+    ATTN_KV_PREFETCH.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the attention prefetches its K and V into L2 (see [`set_attention_kv_prefetch`]).
+pub fn attention_kv_prefetch() -> bool {
+    ATTN_KV_PREFETCH.load(Ordering::Relaxed)
 }
 
 /// Whether the tensor-core attention runs its double-buffered kernel (half of Q in registers, two

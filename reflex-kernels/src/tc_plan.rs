@@ -309,6 +309,9 @@ pub struct TcAttentionPlan {
     /// Adjacent lanes of the combine kernel per output (1, 2, 4 or 8), each summing every
     /// `combine_lanes`-th split ([`crate::set_attention_combine_lanes`]).
     pub combine_lanes: usize,
+    /// Each CTA first asks L2 for its share of the split's K and V past the first tile
+    /// ([`crate::set_attention_kv_prefetch`]).
+    pub kv_prefetch: bool,
 }
 
 /// Most lanes the combine spreads one output's splits over.
@@ -362,6 +365,7 @@ impl TcAttentionPlan {
             chains4: false,
             double_buffer: false,
             combine_lanes: 1,
+            kv_prefetch: false,
         })
     }
 
@@ -402,6 +406,15 @@ impl TcAttentionPlan {
         }
         Self {
             combine_lanes: lanes,
+            ..self
+        }
+    }
+
+    /// The same plan with the split's K and V prefetched into L2 at each CTA's start (`true`) or
+    /// not. Only a hint: the arithmetic and its order are the same.
+    pub fn with_kv_prefetch(self, kv_prefetch: bool) -> Self {
+        Self {
+            kv_prefetch,
             ..self
         }
     }
@@ -494,6 +507,7 @@ impl TcAttentionPlan {
             ("PART16", self.part16 as usize),
             ("CHAINS4", self.chains4 as usize),
             ("CLANES", self.combine_lanes),
+            ("KVPF", self.kv_prefetch as usize),
         ];
         for (k, v) in values {
             text += &format!("#define {k} {v}\n");
@@ -749,5 +763,9 @@ mod tests {
         let text = pi0_attention(611).defines();
         assert_defines_match(include_str!("kernels/attention_tc.cu"), &text);
         assert!(text.contains("#define MASK_T unsigned char\n"));
+        // The K/V prefetch is off unless asked for, and changes no other define.
+        assert!(text.contains("#define KVPF 0\n"));
+        let pf = pi0_attention(611).with_kv_prefetch(true).defines();
+        assert_eq!(pf, text.replace("#define KVPF 0\n", "#define KVPF 1\n"));
     }
 }

@@ -39,6 +39,10 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         "--attn-partials".as_ref(),
         "f32".as_ref(),
         "--attn-s-chains4".as_ref(),
+        "--attn-combine".as_ref(),
+        "lanes".as_ref(),
+        "--attn-kv-prefetch".as_ref(),
+        "on".as_ref(),
         "--gemm-reduce".as_ref(),
         "cluster".as_ref(),
         "--gemm-glu".as_ref(),
@@ -77,6 +81,8 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert_eq!(j["attn_double_buffer"], false);
     assert_eq!(j["attn_partials_16bit"], false);
     assert_eq!(j["attn_s_chains4"], true);
+    assert_eq!(j["attn_combine_lanes"], true);
+    assert_eq!(j["attn_kv_prefetch"], true);
     // And the GEMM's (defaults: the reduce kernel, a separate GLU, 1 CTA per SM).
     assert_eq!(j["gemm_cluster_reduce"], true);
     assert_eq!(j["gemm_glu"], true);

@@ -98,6 +98,11 @@ pub struct BenchArgs {
     /// library's (`reflex_kernels::attention_combine_lanes`, single). An A/B knob.
     #[arg(long, value_enum)]
     pub attn_combine: Option<AttnCombine>,
+    /// Each tensor-core attention CTA first asks L2 for its share of its key split's K and V
+    /// (`on`) or not (`off`). Default: the library's (`reflex_kernels::attention_kv_prefetch`,
+    /// off). An A/B knob.
+    #[arg(long, value_enum)]
+    pub attn_kv_prefetch: Option<OnOff>,
     /// The tensor-core GEMM's A/B knobs.
     #[command(flatten)]
     pub gemm_args: crate::kernel_args::GemmArgs,
@@ -291,6 +296,8 @@ pub struct BenchReport {
     pub attn_double_buffer: bool,
     /// Whether the attention's combine spread splits over lanes (`--attn-combine`).
     pub attn_combine_lanes: bool,
+    /// Whether the attention prefetched its split's K and V into L2 (`--attn-kv-prefetch`).
+    pub attn_kv_prefetch: bool,
     /// Whether the GEMM's splits summed in a cluster (`--gemm-reduce`).
     pub gemm_cluster_reduce: bool,
     /// Whether the gate/up GEMM fused the GLU (`--gemm-glu`).
@@ -328,6 +335,15 @@ pub enum AttnCombine {
     Single,
     /// Up to 8 adjacent lanes per output, each summing every lanes-th split.
     Lanes,
+}
+
+/// `--attn-kv-prefetch`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OnOff {
+    /// Switched on.
+    On,
+    /// Switched off.
+    Off,
 }
 
 /// Runs the command.
@@ -391,6 +407,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     }
     if let Some(c) = args.attn_combine {
         reflex_kernels::set_attention_combine_lanes(c == AttnCombine::Lanes);
+    }
+    if let Some(p) = args.attn_kv_prefetch {
+        reflex_kernels::set_attention_kv_prefetch(p == OnOff::On);
     }
     args.gemm_args.apply();
     let (setup, model) = match &args.random {
@@ -592,6 +611,7 @@ fn go<M: StreamingModel + 'static>(
         attn_s_chains4: reflex_kernels::attention_s_chains4(),
         attn_double_buffer: reflex_kernels::attention_double_buffer(),
         attn_combine_lanes: reflex_kernels::attention_combine_lanes(),
+        attn_kv_prefetch: reflex_kernels::attention_kv_prefetch(),
         gemm_cluster_reduce: reflex_kernels::gemm_cluster_reduce(),
         gemm_glu: reflex_kernels::gemm_glu(),
         gemm_ctas_per_sm: reflex_kernels::gemm_ctas_per_sm(),

@@ -892,6 +892,7 @@ fn attention(
                 .with_chains4(crate::attention_s_chains4())
                 .with_double_buffer(crate::attention_double_buffer())
                 .with_combine_lanes(crate::attention_combine_lanes())
+                .with_kv_prefetch(crate::attention_kv_prefetch())
         })
     {
         let out = empty_like(&q, vec![b, tq, h, hd], q.dtype);

@@ -103,6 +103,14 @@ fn main() {
                 plan.defines() + COMMON + ATTENTION,
             ));
         }
+        // With the K/V prefetch, on both kernels.
+        for (db, v) in [(false, "_p16pf"), (true, "_dbp16pf")] {
+            let plan = pi0_attention(tk, true, false, db).with_kv_prefetch(true);
+            cases.push((
+                format!("attention_{n}{v}"),
+                plan.defines() + COMMON + ATTENTION,
+            ));
+        }
     }
     // SigLIP's encoder attention (head dim 72, padded; no mask, no split) in f16.
     let s = [256 * 16 * 72, 16 * 72, 72];

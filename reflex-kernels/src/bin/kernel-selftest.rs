@@ -851,6 +851,20 @@ impl Suite {
                     combine_lanes(|| variant(true, false, true)),
                 ),
             ];
+            // K and V prefetched into L2 (`set_attention_kv_prefetch`): a hint, so the same bits
+            // as without it, on both kernels.
+            let prefetched = [
+                (
+                    "double-buffered",
+                    kv_prefetch(|| variant(true, false, true)),
+                    variant(true, false, true),
+                ),
+                (
+                    "single-buffered",
+                    kv_prefetch(|| variant(true, false, false)),
+                    variant(true, false, false),
+                ),
+            ];
             let qd: Vec<f32> = qv
                 .chunks((HEADS + 2) * HEAD_DIM)
                 .flat_map(|r| r[..HEADS * HEAD_DIM].to_vec())
@@ -897,6 +911,17 @@ impl Suite {
                     &r,
                     &want,
                     true,
+                );
+            }
+            for (label, got, plain) in &prefetched {
+                self.record_tol(
+                    "dynamic_attention",
+                    format!("{tk} keys, {label}: K/V prefetch bits"),
+                    dtype,
+                    got,
+                    plain,
+                    plain,
+                    f64::MIN_POSITIVE,
                 );
             }
         }
@@ -1437,6 +1462,15 @@ fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T)
 
 /// `f` with the attention's combine spreading each output's splits over lanes (off by
 /// default), the switch restored after.
+/// Runs `f` with the attention's K/V prefetch on, then restores the switch.
+fn kv_prefetch<T>(f: impl FnOnce() -> T) -> T {
+    let was = reflex_kernels::attention_kv_prefetch();
+    reflex_kernels::set_attention_kv_prefetch(true);
+    let y = f();
+    reflex_kernels::set_attention_kv_prefetch(was);
+    y
+}
+
 fn combine_lanes<T>(f: impl FnOnce() -> T) -> T {
     let was = reflex_kernels::attention_combine_lanes();
     reflex_kernels::set_attention_combine_lanes(true);

@@ -15,14 +15,15 @@
 // MASK_T (its element type), MASK_BS (its batch stride, 0 = one mask for all), PER (keys per
 // split), SPLITS, F16 (0 = bf16), PART16 (1: the split partials are stored normalised in the
 // operand type, half the bytes of f32), CHAINS4 (1: S in four mma chains, not two), CLANES (the
-// combine's lanes per output: 1, 2, 4 or 8). Head rows must be 16-byte aligned (the host checks).
+// combine's lanes per output: 1, 2, 4 or 8), KVPF (1: each CTA first asks L2 for a share of its
+// split's K and V past the first tile). Head rows must be 16-byte aligned (the host checks).
 
 #if !defined(HD) || !defined(HDP) || !defined(G) || !defined(TQ) || !defined(TK) || \
     !defined(KVH) || !defined(BATCH) || !defined(QS0) || !defined(QS1) || !defined(QS2) || \
     !defined(KS0) || !defined(KS1) || !defined(KS2) || !defined(VS0) || !defined(VS1) || \
     !defined(VS2) || !defined(HAS_MASK) || !defined(MASK_T) || !defined(MASK_BS) || \
     !defined(PER) || !defined(SPLITS) || !defined(F16) || !defined(PART16) || !defined(CHAINS4) || \
-    !defined(CLANES)
+    !defined(CLANES) || !defined(KVPF)
 #error "attention_tc.cu: the host defines every parameter (tc_plan.rs)"
 #endif
 
@@ -52,6 +53,24 @@ __device__ __forceinline__ void load_kv(u16* dst, const u16* __restrict__ src, s
         cp_async16(smem_addr(&dst[r * HDP + swz(r, c) * 8]), src + base, ok);
     }
 }
+
+#if KVPF
+// Asks L2 for keys [k0, kend) of K and V, one 128-byte line per thread and step; the split's
+// row-block CTAs (blockIdx.y) share the lines. The loop's copies then wait on L2 rather than HBM:
+// each tile's copy is issued only one tile ahead. A hint only: nothing is read or written.
+__device__ __forceinline__ void prefetch_kv(const u16* __restrict__ k, const u16* __restrict__ v,
+                                            u32 b, u32 kh, u32 k0, u32 kend, u32 tid) {
+    constexpr u32 LPR = (HD * 2 + 127) / 128;  // lines per head row
+    const u32 n = (kend > k0 ? kend - k0 : 0) * LPR;
+    for (u32 i = blockIdx.y * 128 + tid; i < 2 * n; i += gridDim.y * 128) {
+        const bool isv = i >= n;
+        const u32 j = isv ? i - n : i, key = k0 + j / LPR, c = j % LPR;
+        const u16* p = isv ? v + (size_t)b * VS0 + (size_t)key * VS1 + (size_t)kh * VS2
+                           : k + (size_t)b * KS0 + (size_t)key * KS1 + (size_t)kh * KS2;
+        asm volatile("prefetch.global.L2 [%0];\n" ::"l"(p + c * 64));
+    }
+}
+#endif
 
 // Where the (max, sum) pairs start in `part`: after SPLITS × bkhs × ROWS × HD accumulators,
 // f32, or 16-bit with PART16 (HD is a multiple of 8, so the pairs stay 16-byte aligned).
@@ -261,6 +280,9 @@ extern "C" __global__ void __launch_bounds__(128)
     asm volatile("cp.async.commit_group;\n" ::);
     load_kv(sV, v, VS0, VS1, VS2, b, kh, kbeg, kend, tid);
     asm volatile("cp.async.commit_group;\n" ::);
+#if KVPF
+    prefetch_kv(k, v, b, kh, kbeg + KT, kend, tid);
+#endif
 
     for (u32 k0 = kbeg; k0 < kend; k0 += KT) {
         const u32 kn = k0 + KT;
@@ -354,6 +376,9 @@ extern "C" __global__ void __launch_bounds__(128)
     load_kv(slots + 2 * KT * HDP, k, KS0, KS1, KS2, b, kh, kbeg, kend, tid);
     load_kv(slots + 3 * KT * HDP, v, VS0, VS1, VS2, b, kh, kbeg, kend, tid);
     asm volatile("cp.async.commit_group;\n" ::);
+#if KVPF
+    prefetch_kv(k, v, b, kh, kbeg + KT, kend, tid);
+#endif
     asm volatile("cp.async.wait_group 1;\n" ::);  // Q is in; tile 0 may not be
     __syncthreads();
     u32 qa[KREG][4];
