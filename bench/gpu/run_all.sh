@@ -56,7 +56,8 @@
 #                     pi0_n1_ctas1 with the attention planner at 1 CTA per SM, pi0_n1_lanes /
 #                     pi0_lanes with the attention combine over lanes, pi0_n1_cs / pi0_cs with one
 #                     lane, the default; pi0_n1_kvpf / pi0_kvpf with the attention's K/V
-#                     prefetched into L2, pi0_n1_kvpf_lanes / pi0_kvpf_lanes with both)
+#                     prefetched into L2, pi0_n1_kvpf_lanes / pi0_kvpf_lanes with both;
+#                     smolvla_hout with SmolVLA's head rows outside the loop's graph)
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
@@ -338,6 +339,9 @@ run_spec() {
         pi0_n1_pfg2) spec_n1 --gemm-ctas-per-sm 2 --l2-prefetch layer ;;
         pi0_pf) spec_sweep --l2-prefetch layer ;;
         pi05_pf) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
+        # SmolVLA with its head rows (the state token) written before the loop, outside the
+        # recorded graph (--head-outside-loop: the form before 2026-12-22; same bits).
+        smolvla_hout) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --head-outside-loop" ;;
         smolvla_pf) want=$T_SMOLVLA; args="--random smolvla --dtype bf16 --window 1 --windows 1 --l2-prefetch layer" ;;
         # Pi0 N=10 with attention splits of at least 240 / 480 keys (23 / 11 splits of the
         # 5,651 keys instead of the planner's 36): the N=10 split count's A/B beside pi0_mk320.
@@ -353,9 +357,9 @@ run_spec() {
         pi0_ctas1) spec_n10 --attn-ctas-per-sm 1 ;;
         pi0_n1_ctas1) spec_n1 --attn-ctas-per-sm 1 ;;
         # pi0_n1 / pi0 at N=10 with the attention combine's splits spread over up to 8 lanes per
-        # output (--attn-combine lanes), and with one thread per output walking every split
-        # (single: the default again since 2026-12-22; the _cs runs of that day measured it
-        # against the first lanes kernel, then the default).
+        # output (--attn-combine lanes: the default since 2026-12-22's second session, from 16
+        # splits, so N=1 keeps one lane), and with one thread per output walking every split
+        # (single).
         pi0_n1_lanes) spec_n1 --attn-combine lanes ;;
         pi0_lanes) spec_n10 --attn-combine lanes ;;
         pi0_n1_cs) spec_n1 --attn-combine single ;;

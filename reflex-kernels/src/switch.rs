@@ -14,7 +14,7 @@ static ATTN_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_CTA
 static CUBLASLT_MIN_ROWS: AtomicUsize = AtomicUsize::new(crate::CUBLASLT_MIN_ROWS);
 static ATTN_PART16: AtomicBool = AtomicBool::new(true);
 static ATTN_CHAINS4: AtomicBool = AtomicBool::new(false);
-static ATTN_COMBINE_LANES: AtomicBool = AtomicBool::new(false);
+static ATTN_COMBINE_LANES: AtomicBool = AtomicBool::new(true);
 static ATTN_KV_PREFETCH: AtomicBool = AtomicBool::new(false);
 static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(true);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
@@ -125,12 +125,11 @@ pub fn attention_s_chains4() -> bool {
 }
 
 /// Whether the tensor-core attention's combine spreads each output's key splits over several
-/// adjacent lanes (up to 8, each summing at least 4 splits, then a shuffle butterfly;
-/// [`TcAttentionPlan::with_combine_lanes`](crate::tc_plan::TcAttentionPlan::with_combine_lanes))
-/// rather than one thread walking every split. Off by default: its first form measured 1.025×
-/// slower on Pi0 N=1's loop and 1.006× faster on N=10's (H100, 2026-12-22); the current form
-/// (unrolled loads) is not yet measured. The f32 sum order changes with it. An A/B knob
-/// (`reflex bench --attn-combine lanes`).
+/// adjacent lanes (up to 8, each summing at least 4 splits, then a shuffle butterfly; from 16
+/// splits: [`TcAttentionPlan::with_combine_lanes`](crate::tc_plan::TcAttentionPlan::with_combine_lanes))
+/// rather than one thread walking every split. On by default: Pi0 N=10's loop (36 splits over
+/// 8 lanes) was 1.023× faster with it (H100, 2026-12-22); N=1's 8 splits keep one lane either
+/// way. The f32 sum order changes with it. An A/B knob (`reflex bench --attn-combine single`).
 pub fn set_attention_combine_lanes(enabled: bool) {
     ATTN_COMBINE_LANES.store(enabled, Ordering::Relaxed);
 }
@@ -143,8 +142,8 @@ pub fn attention_combine_lanes() -> bool {
 /// Whether each tensor-core attention CTA first asks L2 for its share of its key split's K and V
 /// past the first tile (`prefetch.global.L2`, one line per thread; the split's row-block CTAs
 /// share the lines), so that the tiles' copies, each issued one tile ahead, wait on L2 rather
-/// than HBM. Off by default until measured. The bits do not change. An A/B knob (`reflex bench
-/// --attn-kv-prefetch on`).
+/// than HBM. Off by default: Pi0 N=10's loop was 1.018× slower with it (H100, 2026-12-22). The
+/// bits do not change. An A/B knob (`reflex bench --attn-kv-prefetch on`).
 pub fn set_attention_kv_prefetch(enabled: bool) {
     ATTN_KV_PREFETCH.store(enabled, Ordering::Relaxed);
 }

@@ -318,6 +318,10 @@ pub struct TcAttentionPlan {
 pub const ATTN_COMBINE_MAX_LANES: usize = 8;
 /// Fewest splits each combine lane sums before another lane is worth its shuffles.
 pub const ATTN_COMBINE_SPLITS_PER_LANE: usize = 4;
+/// Fewest splits the combine spreads over lanes. Pi0 N=10's 36 splits over 8 lanes made its
+/// loop 1.023× faster (H100, 2026-12-22); N=1's 8 over 2 lanes measured 1.025× slower in the
+/// combine's first form and was not measured in this one, so it keeps one lane.
+pub const ATTN_COMBINE_MIN_SPLITS: usize = 16;
 
 impl TcAttentionPlan {
     /// The plan, or `None` when the kernel cannot take the problem: a head dim that is not a
@@ -393,12 +397,14 @@ impl TcAttentionPlan {
         Self { chains4, ..self }
     }
 
-    /// The same plan with the combine's splits spread over several lanes per output (`true`: the
-    /// largest power of two up to [`ATTN_COMBINE_MAX_LANES`] that leaves each lane at least
+    /// The same plan with the combine's splits spread over several lanes per output (`true`,
+    /// from [`ATTN_COMBINE_MIN_SPLITS`] splits: the largest power of two up to
+    /// [`ATTN_COMBINE_MAX_LANES`] that leaves each lane at least
     /// [`ATTN_COMBINE_SPLITS_PER_LANE`] splits) or one lane per output.
     pub fn with_combine_lanes(self, spread: bool) -> Self {
         let mut lanes = 1;
         while spread
+            && self.splits >= ATTN_COMBINE_MIN_SPLITS
             && lanes < ATTN_COMBINE_MAX_LANES
             && self.splits >= 2 * lanes * ATTN_COMBINE_SPLITS_PER_LANE
         {
@@ -692,14 +698,15 @@ mod tests {
 
     #[test]
     fn the_combine_spreads_many_splits_over_lanes() {
-        // Pi0 N=10 (36 splits) gets 8 lanes of 4-5 splits, N=1 (8) two of 4; one or a few
-        // splits keep one lane per output, as the earlier combine, and the switch off does too.
+        // Pi0 N=10 (36 splits) gets 8 lanes of 4-5 splits; N=1's 8 splits, like any count
+        // under ATTN_COMBINE_MIN_SPLITS, keep one lane per output (the earlier combine), and the
+        // switch off does too.
         let lanes = |tk: usize, spread: bool| {
             let p = pi0_attention(tk).with_combine_lanes(spread);
             (p.splits, p.combine_lanes)
         };
         assert_eq!(lanes(5651, true), (36, 8));
-        assert_eq!(lanes(611, true), (8, 2));
+        assert_eq!(lanes(611, true), (8, 1));
         assert_eq!(lanes(5651, false), (36, 1));
         assert_eq!(lanes(40, true), (1, 1));
         assert_eq!(lanes(2291, true), (29, 4));
@@ -707,13 +714,16 @@ mod tests {
             let p = pi0_attention(tk).with_combine_lanes(true);
             let l = p.combine_lanes;
             assert!(l.is_power_of_two() && l <= ATTN_COMBINE_MAX_LANES, "{p:?}");
+            assert!(l == 1 || p.splits >= ATTN_COMBINE_MIN_SPLITS, "{p:?}");
             assert!(
                 l == 1 || p.splits >= l * ATTN_COMBINE_SPLITS_PER_LANE,
                 "{p:?}"
             );
             // The most lanes the rule allows: doubling would leave a lane too few splits.
             assert!(
-                l == ATTN_COMBINE_MAX_LANES || p.splits < 2 * l * ATTN_COMBINE_SPLITS_PER_LANE,
+                l == ATTN_COMBINE_MAX_LANES
+                    || p.splits < ATTN_COMBINE_MIN_SPLITS
+                    || p.splits < 2 * l * ATTN_COMBINE_SPLITS_PER_LANE,
                 "{p:?}"
             );
             // Every (row, 4 head-dim elements) output has its lanes inside the grid.

@@ -40,7 +40,7 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         "f32".as_ref(),
         "--attn-s-chains4".as_ref(),
         "--attn-combine".as_ref(),
-        "lanes".as_ref(),
+        "single".as_ref(),
         "--attn-kv-prefetch".as_ref(),
         "on".as_ref(),
         "--gemm-reduce".as_ref(),
@@ -50,6 +50,7 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         "--gemm-ctas-per-sm".as_ref(),
         "2".as_ref(),
         "--no-capture-observe".as_ref(),
+        "--head-outside-loop".as_ref(),
     ]);
     assert_eq!(r.exit, Exit::Ok, "{}", r.all());
     for needle in [
@@ -81,8 +82,9 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert_eq!(j["attn_double_buffer"], false);
     assert_eq!(j["attn_partials_16bit"], false);
     assert_eq!(j["attn_s_chains4"], true);
-    assert_eq!(j["attn_combine_lanes"], true);
+    assert_eq!(j["attn_combine_lanes"], false);
     assert_eq!(j["attn_kv_prefetch"], true);
+    assert_eq!(j["head_in_loop"], false);
     // And the GEMM's (defaults: the reduce kernel, a separate GLU, 1 CTA per SM).
     assert_eq!(j["gemm_cluster_reduce"], true);
     assert_eq!(j["gemm_glu"], true);

@@ -94,8 +94,8 @@ pub struct BenchArgs {
     #[arg(long, value_enum)]
     pub attn_buffering: Option<AttnBuffering>,
     /// The tensor-core attention's combine: each output's key splits spread over `lanes` (up to
-    /// 8 adjacent lanes, then a shuffle sum) or walked by a `single` thread. Default: the
-    /// library's (`reflex_kernels::attention_combine_lanes`, single). An A/B knob.
+    /// 8 adjacent lanes from 16 splits, then a shuffle sum) or walked by a `single` thread.
+    /// Default: the library's (`reflex_kernels::attention_combine_lanes`, lanes). An A/B knob.
     #[arg(long, value_enum)]
     pub attn_combine: Option<AttnCombine>,
     /// Each tensor-core attention CTA first asks L2 for its share of its key split's K and V
@@ -116,6 +116,11 @@ pub struct BenchArgs {
     /// `bench/gpu/RESULTS.md`). The CPU never records.
     #[arg(long)]
     pub no_capture_observe: bool,
+    /// Write SmolVLA's head rows (the state token) before the loop, outside its recorded graph,
+    /// as before 2026-12-22 (`StreamConfig::head_in_loop` off; the default records them with
+    /// the loop). Same bits. An A/B knob; Pi0 and Pi0.5 have no head rows.
+    #[arg(long)]
+    pub head_outside_loop: bool,
     /// After the measured chunks, run one more Reflex chunk (a new frame's `observe`, then
     /// `act` and the read-back) inside a CUDA profiler range, for a profiler started with
     /// `--profile-from-start off` (e.g. `ncu`); the report does not include it. Needs `cuda`.
@@ -298,6 +303,9 @@ pub struct BenchReport {
     pub attn_combine_lanes: bool,
     /// Whether the attention prefetched its split's K and V into L2 (`--attn-kv-prefetch`).
     pub attn_kv_prefetch: bool,
+    /// Whether the head rows of `D` were written inside the loop's work (`--head-outside-loop`
+    /// off).
+    pub head_in_loop: bool,
     /// Whether the GEMM's splits summed in a cluster (`--gemm-reduce`).
     pub gemm_cluster_reduce: bool,
     /// Whether the gate/up GEMM fused the GLU (`--gemm-glu`).
@@ -459,7 +467,8 @@ fn go<M: StreamingModel + 'static>(
     let capture = args.device == DeviceArg::Cuda && !args.no_capture;
     let config = StreamConfig::new(args.window, 0, frame_len)
         .with_capture_loop(capture)
-        .with_capture_observe(capture && !args.no_capture_observe);
+        .with_capture_observe(capture && !args.no_capture_observe)
+        .with_head_in_loop(!args.head_outside_loop);
     let chunk_size = model.geometry().chunk;
 
     // 1. Inference, the three strategies in lockstep on one stream (Standard is the oracle).
@@ -541,7 +550,8 @@ fn go<M: StreamingModel + 'static>(
     for (wi, &n) in args.windows.iter().enumerate() {
         let cfg = StreamConfig::new(n, 0, frame_len)
             .with_capture_loop(capture)
-            .with_capture_observe(capture && !args.no_capture_observe);
+            .with_capture_observe(capture && !args.no_capture_observe)
+            .with_head_in_loop(!args.head_outside_loop);
         let mut lat = [Vec::new(), Vec::new()];
         let mut in_use: [Option<u64>; 2] = [None, None];
         let mut cache_bytes = 0;
@@ -612,6 +622,7 @@ fn go<M: StreamingModel + 'static>(
         attn_double_buffer: reflex_kernels::attention_double_buffer(),
         attn_combine_lanes: reflex_kernels::attention_combine_lanes(),
         attn_kv_prefetch: reflex_kernels::attention_kv_prefetch(),
+        head_in_loop: !args.head_outside_loop,
         gemm_cluster_reduce: reflex_kernels::gemm_cluster_reduce(),
         gemm_glu: reflex_kernels::gemm_glu(),
         gemm_ctas_per_sm: reflex_kernels::gemm_ctas_per_sm(),

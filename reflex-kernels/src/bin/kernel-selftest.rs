@@ -848,7 +848,11 @@ impl Suite {
                 ("double-buffered, f32 partials", variant(false, false, true)),
                 (
                     "combine over lanes",
-                    combine_lanes(|| variant(true, false, true)),
+                    combine_lanes(true, || variant(true, false, true)),
+                ),
+                (
+                    "combine, one lane",
+                    combine_lanes(false, || variant(true, false, true)),
                 ),
             ];
             // K and V prefetched into L2 (`set_attention_kv_prefetch`): a hint, so the same bits
@@ -1471,9 +1475,10 @@ fn kv_prefetch<T>(f: impl FnOnce() -> T) -> T {
     y
 }
 
-fn combine_lanes<T>(f: impl FnOnce() -> T) -> T {
+/// Runs `f` with the attention combine over lanes on (`lanes`) or off, then restores the switch.
+fn combine_lanes<T>(lanes: bool, f: impl FnOnce() -> T) -> T {
     let was = reflex_kernels::attention_combine_lanes();
-    reflex_kernels::set_attention_combine_lanes(true);
+    reflex_kernels::set_attention_combine_lanes(lanes);
     let y = f();
     reflex_kernels::set_attention_combine_lanes(was);
     y

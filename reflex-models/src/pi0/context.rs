@@ -201,6 +201,11 @@ impl SegmentPlan {
         &self.positions
     }
 
+    /// RoPE's cos/sin rows at the segment's positions (what rotating its keys reads).
+    pub(crate) fn cos_sin(&self) -> (&Tensor<2>, &Tensor<2>) {
+        (&self.cos, &self.sin)
+    }
+
     /// Whether `context` is the one this plan's mask was made for (same validity).
     pub(crate) fn fits(&self, context: Option<&Context>) -> bool {
         let cv: &[bool] = context.map(|c| c.valid.as_slice()).unwrap_or(&[]);

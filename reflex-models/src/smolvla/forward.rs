@@ -13,6 +13,16 @@ use crate::pi0::context::{
 use crate::pi0::forward::{check_finite, shape_err};
 use crate::pi0::{Context, Embedded, FrameInputs, LayerKv, PiHead, SegmentKv};
 
+/// What [`SmolVlaModel::encode_state_planned`] reads besides the state and the context: the
+/// state token's mask and RoPE rows at its position, and the state's zero padding. It depends on
+/// the context's validity and the state's length only, so one serves every chunk of a merged
+/// layout.
+#[derive(Debug, Clone)]
+pub struct StatePlan {
+    segment: SegmentPlan,
+    pad: Option<Tensor<1>>,
+}
+
 impl SmolVlaModel {
     /// Vision encoder, pixel-shuffle connector and `× √text_width` on every camera (the factor
     /// is f32 `√width`, as LeRobot's `embed_prefix` applies it).
@@ -348,26 +358,85 @@ impl SmolVlaModel {
     /// # Errors
     /// More than `max_state_dim` values; NaN/Inf.
     pub fn embed_state(&self, state: &Tensor<1>) -> Result<Tensor<2>> {
-        let n = state.dims()[0];
+        let pad = self.state_padding(state.dims()[0])?;
+        check_finite("state", state)?;
+        self.embed_padded_state(state, pad.as_ref())
+    }
+
+    /// The zeros that pad a state of `n` values to `max_state_dim` (`None` for none).
+    fn state_padding(&self, n: usize) -> Result<Option<Tensor<1>>> {
         let max = self.arch.max_state_dim;
         if n > max {
             return Err(shape_err("state", format!("at most {max} values"), n));
         }
-        check_finite("state", state)?;
+        Ok((n < max).then(|| Tensor::zeros([max - n], (&self.device, DType::F32))))
+    }
+
+    /// [`SmolVlaModel::embed_state`] with the padding given and the values unchecked: no
+    /// uploads and no device reads.
+    fn embed_padded_state(&self, state: &Tensor<1>, pad: Option<&Tensor<1>>) -> Result<Tensor<2>> {
+        let n = state.dims()[0] + pad.map_or(0, |p| p.dims()[0]);
+        let max = self.arch.max_state_dim;
+        if n != max {
+            return Err(shape_err("padded state", max, n));
+        }
         let s = state.clone().cast(DType::F32);
-        let s = if n < max {
-            Tensor::cat(
-                vec![s, Tensor::zeros([max - n], (&self.device, DType::F32))],
-                0,
-            )
-        } else {
-            s
+        let s = match pad {
+            Some(p) => Tensor::cat(vec![s, p.clone()], 0),
+            None => s,
         };
         let row = s.unsqueeze_dim::<2>(0).cast(self.dtype);
         match &self.head {
             PiHead::Pi0(h) => Ok(linear(&h.state_proj, row)),
             PiHead::Pi05(_) => Err(ModelError::Config("SmolVLA has a state_proj head".into())),
         }
+    }
+
+    /// The plan of [`SmolVlaModel::encode_state_planned`] for a state of `state_len` values over
+    /// `context` at `position` (checked): its mask, RoPE rows and padding, on the device.
+    ///
+    /// # Errors
+    /// More than `max_state_dim` values; a position outside the table; a context of the wrong
+    /// geometry.
+    pub fn state_plan(
+        &self,
+        state_len: usize,
+        context: &Context,
+        position: usize,
+    ) -> Result<StatePlan> {
+        Ok(StatePlan {
+            pad: self.state_padding(state_len)?,
+            segment: self.segment_plan(&[true], &[position], Some(context))?,
+        })
+    }
+
+    /// [`SmolVlaModel::encode_state`] then [`SmolVlaModel::rotate_segment`], reading `plan`: the
+    /// same ops, with no uploads and no device reads (the state's values are not checked), so
+    /// it can be recorded.
+    ///
+    /// # Errors
+    /// `state` or `context` not what `plan` was made for.
+    pub fn encode_state_planned(
+        &self,
+        state: &Tensor<1>,
+        context: &Context,
+        plan: &StatePlan,
+    ) -> Result<Context> {
+        self.check_context(context)?;
+        let emb = self.embed_padded_state(state, plan.pad.as_ref())?;
+        let seg = self.encode_segment_planned(emb, &plan.segment, Some(context))?;
+        let (cos, sin) = plan.segment.cos_sin();
+        let layers = seg
+            .layers
+            .into_iter()
+            .map(|l| {
+                Ok(LayerKv {
+                    k: rope(l.k, cos, sin)?,
+                    v: l.v,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Context::new(layers, seg.valid)
     }
 
     /// The state token as a one-token VLM segment over `context` (the frames it follows in the

@@ -31,6 +31,8 @@
 //!   **per-chunk segment**: one token encoded with `context` = the frame(s) (`P` and the
 //!   window) at `position` = the number of valid context tokens; rotated and appended to the
 //!   context the expert sees. With N = 1, L = 0 this is exactly the reference prefix.
+//!   [`SmolVlaModel::state_plan`] + [`SmolVlaModel::encode_state_planned`]: the same, rotated,
+//!   with no uploads or device reads (recordable).
 //! - [`SmolVlaModel::cross_kv`]`(context)` → [`CrossKv`]: the cross layers' `k_proj`/`v_proj`
 //!   of the context's cached (rotated) keys and values, head-major flattened. Timestep-
 //!   independent: once per chunk, before the Euler loop.
@@ -68,6 +70,7 @@ mod sample;
 pub mod vision;
 
 pub use denoise::CrossKv;
+pub use forward::StatePlan;
 pub use model::{LoadedSmolVla, SmolVlaModel, SmolVlm, SmolVlmWithExpert};
 pub use sample::Prefix;
 pub use vision::SmolVlmConnector;

@@ -1,6 +1,6 @@
 //! The captured chunk loop ([`StreamConfig::capture_loop`](super::StreamConfig::capture_loop)):
-//! the work of `act` after the merge, recorded once per merged layout as a device graph and
-//! replayed per chunk.
+//! the work of `act` after the merge and the state's check (`D`'s head rows, the per-chunk work,
+//! the Euler loop), recorded once per merged layout as a device graph and replayed per chunk.
 //!
 //! A replay re-runs the recorded kernels against the device buffers they were given while
 //! recording, so everything the loop reads per chunk lives in buffers that stay put:
@@ -11,7 +11,8 @@
 //! - the weights (the model `Arc` the recorded closure holds);
 //! - what depends only on the layout and the fixed Euler schedule (the expert's mask, every
 //!   step's time embedding and RoPE cos/sin of `D`'s positions, the model's chunk constants
-//!   such as SmolVLA's cross-layer mask): the policy's `LoopPlan`, made on the device before
+//!   such as SmolVLA's cross-layer mask, its head plan such as the state token's mask, RoPE
+//!   rows and padding): the policy's `LoopPlan`, made on the device before
 //!   recording and moved into the closure, so the graph reads them and uploads nothing of ours
 //!   (cubecl's own per-launch metadata aside).
 //!
@@ -122,7 +123,7 @@ impl CapturedLoop {
         //   (pinned by cubecl for the graph's life): the model `Arc` (weights), the state
         //   `Arc<Mutex<State>>` (the cache's merged buffers, which `LoopKey::relocations`
         //   guarantees are the recorded ones), the loop plan (mask, time embeddings, RoPE
-        //   tables, chunk constants) and `inputs`; `self.graph` owns the output.
+        //   tables, chunk constants, head plan) and `inputs`; `self.graph` owns the output.
         // - No concurrent use: replays run under the policy's act lock; the only other writer,
         //   `observe`, writes the ring, which the loop does not touch (the merge, outside the
         //   graph, reads it).

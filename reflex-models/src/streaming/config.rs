@@ -70,6 +70,11 @@ pub struct StreamConfig {
     /// changes with the window); Standard never encodes on observe. Off by default; on flex a
     /// replay re-runs the same ops (same bits).
     pub capture_observe: bool,
+    /// Write the head rows of `D` (SmolVLA's state token) inside the chunk's loop work, so that
+    /// a recorded loop holds them too (on by default). Off: they are written before the loop and
+    /// outside any recording, as before 2026-12-22 (an A/B knob: on CUDA that head is ~0.5k
+    /// launches per chunk). The bits are the same either way.
+    pub head_in_loop: bool,
 }
 
 impl StreamConfig {
@@ -85,6 +90,7 @@ impl StreamConfig {
             timed_stages: false,
             capture_loop: false,
             capture_observe: false,
+            head_in_loop: true,
         }
     }
 
@@ -118,6 +124,12 @@ impl StreamConfig {
     /// With [`StreamConfig::capture_loop`] set.
     pub fn with_capture_loop(mut self, capture: bool) -> Self {
         self.capture_loop = capture;
+        self
+    }
+
+    /// With [`StreamConfig::head_in_loop`] set.
+    pub fn with_head_in_loop(mut self, in_loop: bool) -> Self {
+        self.head_in_loop = in_loop;
         self
     }
 

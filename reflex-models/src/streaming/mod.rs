@@ -20,8 +20,8 @@
 //!   queries attend the merged active rows (the model's `SuffixAttention` hook; no `cat` in the
 //!   loop). The chunk lists the `seq_id`s its merge saw and the time spent in prefill / merge /
 //!   prepare / denoise ([`ActTiming`]).
-//! - [`StreamConfig::capture_loop`]: the work after the merge and `D`'s head rows is recorded
-//!   once per merged layout (the second chunk that sees it) with `burn::tensor::capture` and
+//! - [`StreamConfig::capture_loop`]: the work after the merge (`D`'s head rows included; the
+//!   state's check, a device read, runs before) is recorded once per merged layout (the second chunk that sees it) with `burn::tensor::capture` and
 //!   replayed for every later chunk: one CUDA graph launch instead of the loop's kernel launches,
 //!   bitwise the plain loop (checked on CPU by the tests, on the GPU by `reflex selftest`). The
 //!   noise and the state are copied into buffers the recording owns; the merge runs outside it.

@@ -5,7 +5,8 @@
 //! `sample_actions`), so that with `N = 1, L = 0` the policy computes exactly what the model
 //! computes. The only model-specific parts are the dynamic region's shape (`S` rows, the first
 //! [`head_rows`](StreamingModel::head_rows) of them written once per chunk) and the per-chunk,
-//! timestep-independent work ([`StreamingModel::begin_chunk`]).
+//! timestep-independent work ([`StreamingModel::chunk_head_planned`],
+//! [`StreamingModel::begin_chunk`]).
 
 use burn::prelude::*;
 use burn::tensor::{DType, Int};
@@ -17,7 +18,7 @@ use crate::pi0::{
     Context, Embedded, FrameInputs, LayerKv, Noise, PiModel, SegmentKv, SegmentPlan, StepConstants,
     SuffixAttention,
 };
-use crate::smolvla::{CrossKv, SmolVlaModel};
+use crate::smolvla::{CrossKv, SmolVlaModel, StatePlan};
 
 /// Sizes the policy needs from a model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -116,6 +117,10 @@ fn resolve_noise(
     Ok(x)
 }
 
+fn smolvla_needs_state() -> ModelError {
+    ModelError::State("SmolVLA needs a state vector".into())
+}
+
 /// A state of at most `max` finite values.
 fn check_state_values(state: &Tensor<1>, max: usize) -> Result<()> {
     let n = state.dims()[0];
@@ -137,6 +142,10 @@ pub trait StreamingModel: Send + Sync + 'static {
 
     /// What the per-chunk work reads that depends only on the merged layout.
     type ChunkConstants: Send + 'static;
+
+    /// What [`StreamingModel::chunk_head_planned`] reads besides the state and the context,
+    /// depending only on the merged layout and the state's length.
+    type HeadPlan: Send + 'static;
 
     /// A short name (`"pi0"`, `"pi05"`, `"smolvla"`).
     fn name(&self) -> &'static str;
@@ -160,7 +169,7 @@ pub trait StreamingModel: Send + Sync + 'static {
     /// The block-start rule over `D`'s `S` rows (DESIGN.md §1's `D → D` entry).
     fn dynamic_rule(&self) -> SuffixRule;
 
-    /// Rows at the head of `D` written once per chunk by [`StreamingModel::chunk_head`]
+    /// Rows at the head of `D` written once per chunk ([`StreamingModel::chunk_head_planned`])
     /// (SmolVLA's state token: 1), before the rows every denoising step writes (0 for PI0 and
     /// PI0.5, whose expert produces all of `D` at each step).
     fn head_rows(&self) -> usize;
@@ -287,6 +296,33 @@ pub trait StreamingModel: Send + Sync + 'static {
         position: usize,
     ) -> Result<Option<Vec<LayerKv>>>;
 
+    /// The plan of [`StreamingModel::chunk_head_planned`] for a state of `state`'s length over
+    /// `context` at `position`, checked and on the device (the values are not read:
+    /// [`StreamingModel::check_state`] reads them, every chunk).
+    ///
+    /// # Errors
+    /// A missing or too long state; a position outside the RoPE table; a context of the wrong
+    /// geometry.
+    fn head_plan(
+        &self,
+        state: Option<&Tensor<1>>,
+        context: &Context,
+        position: usize,
+    ) -> Result<Self::HeadPlan>;
+
+    /// [`StreamingModel::chunk_head`] reading `plan` (no uploads, no device reads, so it can be
+    /// recorded): the same ops, bit for bit, for a state that passed
+    /// [`StreamingModel::check_state`].
+    ///
+    /// # Errors
+    /// `state` or `context` not what `plan` was made for.
+    fn chunk_head_planned(
+        &self,
+        state: Option<&Tensor<1>>,
+        context: &Context,
+        plan: &Self::HeadPlan,
+    ) -> Result<Option<Vec<LayerKv>>>;
+
     /// What [`StreamingModel::begin_chunk`] reads that depends only on the context's validity
     /// (SmolVLA: the cross layers' mask; PI0: nothing), made before the loop.
     ///
@@ -335,6 +371,7 @@ impl StreamingModel for PiModel {
     /// `sample_actions` does.
     type ChunkState = Option<Tensor<1>>;
     type ChunkConstants = ();
+    type HeadPlan = ();
 
     fn name(&self) -> &'static str {
         match self.variant() {
@@ -485,6 +522,24 @@ impl StreamingModel for PiModel {
         Ok(None)
     }
 
+    fn head_plan(
+        &self,
+        _state: Option<&Tensor<1>>,
+        _context: &Context,
+        _position: usize,
+    ) -> Result<Self::HeadPlan> {
+        Ok(())
+    }
+
+    fn chunk_head_planned(
+        &self,
+        _state: Option<&Tensor<1>>,
+        _context: &Context,
+        _plan: &Self::HeadPlan,
+    ) -> Result<Option<Vec<LayerKv>>> {
+        Ok(None)
+    }
+
     fn chunk_constants(&self, _context_valid: &[bool]) -> Result<Self::ChunkConstants> {
         Ok(())
     }
@@ -518,6 +573,8 @@ impl StreamingModel for SmolVlaModel {
     type ChunkState = CrossKv;
     /// The cross layers' mask over the context.
     type ChunkConstants = Tensor<4, Bool>;
+    /// The state token's mask, RoPE rows and padding.
+    type HeadPlan = StatePlan;
 
     fn name(&self) -> &'static str {
         "smolvla"
@@ -652,7 +709,7 @@ impl StreamingModel for SmolVlaModel {
 
     fn check_state(&self, state: Option<&Tensor<1>>) -> Result<()> {
         match state {
-            None => Err(ModelError::State("SmolVLA needs a state vector".into())),
+            None => Err(smolvla_needs_state()),
             Some(s) => check_state_values(s, self.arch().max_state_dim),
         }
     }
@@ -672,12 +729,33 @@ impl StreamingModel for SmolVlaModel {
         context: &Context,
         position: usize,
     ) -> Result<Option<Vec<LayerKv>>> {
-        let state =
-            state.ok_or_else(|| ModelError::State("SmolVLA needs a state vector".into()))?;
+        let state = state.ok_or_else(smolvla_needs_state)?;
         // The state token, one VLM segment over [P; W], rotated at its position: exactly the
         // rows `encode_prefix` appends to the frame's context.
         let seg = self.encode_state(state, context, position)?;
         Ok(Some(self.rotate_segment(&seg)?.layers))
+    }
+
+    fn head_plan(
+        &self,
+        state: Option<&Tensor<1>>,
+        context: &Context,
+        position: usize,
+    ) -> Result<Self::HeadPlan> {
+        let state = state.ok_or_else(smolvla_needs_state)?;
+        self.state_plan(state.dims()[0], context, position)
+    }
+
+    fn chunk_head_planned(
+        &self,
+        state: Option<&Tensor<1>>,
+        context: &Context,
+        plan: &Self::HeadPlan,
+    ) -> Result<Option<Vec<LayerKv>>> {
+        let state = state.ok_or_else(smolvla_needs_state)?;
+        Ok(Some(
+            self.encode_state_planned(state, context, plan)?.layers,
+        ))
     }
 
     fn chunk_constants(&self, context_valid: &[bool]) -> Result<Self::ChunkConstants> {

@@ -580,7 +580,11 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         let start = Instant::now();
         let _a = lock(&self.act_lock);
         let model = self.model.as_ref();
+        let t = Instant::now();
+        // The state's only check: a device read, so never inside a recorded loop, which reads
+        // the state unchecked.
         model.check_state(state)?;
+        let checked = t.elapsed();
         let x = model.resolve_noise(noise)?;
         let history = self.config.history;
 
@@ -633,7 +637,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         let settled = self.settle();
         let merge = t.elapsed();
 
-        let result = settled.and_then(|()| self.denoise(state, x, strategy, &merged));
+        let result = settled.and_then(|()| self.denoise(state, x, strategy, &merged, checked));
         // split_caches: the merged buffer is free again, the ring stays the source of truth.
         let mut st = lock(&self.state);
         st.cache.split();
@@ -655,25 +659,39 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         })
     }
 
-    /// The per-chunk work and the Euler loop over the merged buffer, as recorded graph replays
-    /// when [`StreamConfig::capture_loop`] is on and the key was seen before, else directly. The
-    /// head rows of `D` are always written directly, first. Returns the actions and the prepare /
-    /// loop times (a replay's prepare is the head rows only: the rest is in the replay).
+    /// The per-chunk work (`D`'s head rows included) and the Euler loop over the merged buffer,
+    /// as recorded graph replays when [`StreamConfig::capture_loop`] is on and the key was seen
+    /// before, else directly. `state` was checked by `act` (in `checked`). Returns the actions
+    /// and the prepare / loop times: a replay's prepare is `checked` only, the rest is in the
+    /// replay.
     fn denoise(
         &self,
         state: Option<&Tensor<1>>,
         x: Tensor<2>,
         strategy: Strategy,
         merged: &MergedContext,
+        checked: Duration,
     ) -> Result<(Tensor<2>, Duration, Duration), StreamError> {
         let model = self.model.as_ref();
-        let t_head = Instant::now();
-        write_head(model, &self.state, merged, state)?;
-        self.settle()?;
-        let head_time = t_head.elapsed();
+        // The A/B's earlier form: the head rows first, outside any recording.
+        let in_loop = self.config.head_in_loop;
+        let t = Instant::now();
+        if !in_loop {
+            write_head_direct(model, &self.state, merged, state)?;
+            self.settle()?;
+        }
+        let checked = checked + t.elapsed();
         let plain = |x| {
             let t = Instant::now();
-            let plan = LoopPlan::new(model, &self.state, &self.layout, merged, self.steps)?;
+            let plan = LoopPlan::new(
+                model,
+                &self.state,
+                &self.layout,
+                merged,
+                self.steps,
+                state,
+                in_loop,
+            )?;
             let plan_time = t.elapsed();
             chunk_loop(
                 model,
@@ -685,7 +703,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
                 state,
                 &|| self.settle(),
             )
-            .map(|(x, prepare, loop_time)| (x, prepare + plan_time + head_time, loop_time))
+            .map(|(x, prepare, loop_time)| (x, checked + plan_time + prepare, loop_time))
         };
         if !self.config.capture_loop {
             return plain(x);
@@ -705,7 +723,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         {
             lock(&self.state).stats.loop_replays += 1;
             self.settle()?;
-            return Ok((actions, head_time, t.elapsed()));
+            return Ok((actions, checked, t.elapsed()));
         }
         slot.recorded = None;
         if slot.seen.as_ref() != Some(&key) {
@@ -715,7 +733,15 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         // Second chunk of this key: record, then replay for this chunk's actions.
         let inputs = Arc::new(Mutex::new(LoopInputs::copy_of(&x, state)));
         // Made here, outside the recording: the graph reads these buffers, it does not upload them.
-        let plan = LoopPlan::new(model, &self.state, &self.layout, merged, self.steps)?;
+        let plan = LoopPlan::new(
+            model,
+            &self.state,
+            &self.layout,
+            merged,
+            self.steps,
+            state,
+            in_loop,
+        )?;
         let run: LoopFn = {
             let (model, shared, inputs) = (
                 Arc::clone(&self.model),
@@ -755,7 +781,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
                 }
                 slot.recorded = Some(rec);
                 self.settle()?;
-                Ok((actions, head_time, t.elapsed()))
+                Ok((actions, checked, t.elapsed()))
             }
             // The recording's run failed: the plain path reports why.
             None => {
@@ -775,9 +801,27 @@ impl<M: StreamingModel> StreamingPolicy<M> {
 }
 
 /// Writes the model's head rows of `D` for this chunk (SmolVLA: the state token over `[P; W]`),
-/// computed over the merged context. Outside any recording: it checks the state's values, a
-/// device read-back (which would abort a recording).
+/// computed over the merged context from `plan` (no uploads, no device reads: recordable).
 fn write_head<M: StreamingModel>(
+    model: &M,
+    shared: &Mutex<State>,
+    plan: Option<&M::HeadPlan>,
+    merged: &MergedContext,
+    state: Option<&Tensor<1>>,
+) -> Result<(), StreamError> {
+    let Some(plan) = plan else {
+        return Ok(());
+    };
+    let context = merged_rows(&lock(shared).cache, merged, 0)?;
+    let head_kv = model.chunk_head_planned(state, &context, plan)?;
+    // Drop the views before the write, or it copies the buffer.
+    drop(context);
+    write_head_rows(shared, head_kv)
+}
+
+/// [`write_head`] without a plan ([`StreamConfig::head_in_loop`] off): the head's uploads
+/// happen here, so never inside a recording.
+fn write_head_direct<M: StreamingModel>(
     model: &M,
     shared: &Mutex<State>,
     merged: &MergedContext,
@@ -789,8 +833,20 @@ fn write_head<M: StreamingModel>(
     let context = merged_rows(&lock(shared).cache, merged, 0)?;
     let head_kv = model.chunk_head(state, &context, merged.first_dynamic_position())?;
     drop(context);
+    write_head_rows(shared, head_kv)
+}
+
+/// Writes the head rows' K/V, one entry per layer, at `D`'s first rows.
+fn write_head_rows(
+    shared: &Mutex<State>,
+    head_kv: Option<Vec<LayerKv>>,
+) -> Result<(), StreamError> {
     if let Some(rows) = head_kv {
         let mut st = lock(shared);
+        #[cfg(test)]
+        if st.cache.device() == &Device::flex() && !st.cache.buffers_exclusive() {
+            st.shared_writes += 1;
+        }
         for (l, kv) in rows.into_iter().enumerate() {
             st.cache.write_dynamic_rows(l, 0, kv.k, kv.v)?;
         }
@@ -798,8 +854,8 @@ fn write_head<M: StreamingModel>(
     Ok(())
 }
 
-/// The per-chunk work over the merged buffer after the head rows (`begin_chunk`, the expert
-/// mask) and the Euler loop from `x` (t = 1) to t = 0, every step writing `D` and attending the
+/// The per-chunk work over the merged buffer (the head rows, `begin_chunk`, the expert mask)
+/// and the Euler loop from `x` (t = 1) to t = 0, every step writing `D` and attending the
 /// merged active rows; `settle` after each timed stage. Returns the actions and the prepare /
 /// loop times. Reads and writes the cache only through `shared`, so a captured loop runs
 /// exactly this.
@@ -815,6 +871,7 @@ fn chunk_loop<M: StreamingModel>(
     settle: &dyn Fn() -> Result<(), StreamError>,
 ) -> Result<(Tensor<2>, Duration, Duration), StreamError> {
     let t = Instant::now();
+    write_head(model, shared, plan.head.as_ref(), merged, state)?;
     let head = model.head_rows();
     let context = merged_rows(&lock(shared).cache, merged, head)?;
     let chunk = model.begin_chunk(state, &context, &plan.chunk)?;
@@ -843,14 +900,16 @@ fn chunk_loop<M: StreamingModel>(
 
 /// What every chunk with one merged layout and step count reads besides the cache, `x` and the
 /// state: the expert's mask, the Euler step, every step's constants (time embedding, RoPE
-/// cos/sin) and the model's per-chunk constants (SmolVLA's cross mask), and the plan of the
-/// fused `D` writes on kernel devices (every step writes the same rows at the same positions).
-/// Made before the loop, so a recorded loop reads device buffers made outside it.
+/// cos/sin) and the model's per-chunk constants (SmolVLA's cross mask), the head rows' plan
+/// (SmolVLA's state-token mask, RoPE rows and padding; `None` without head rows), and the plan
+/// of the fused `D` writes on kernel devices (every step writes the same rows at the same
+/// positions). Made before the loop, so a recorded loop reads device buffers made outside it.
 struct LoopPlan<M: StreamingModel> {
     mask: Tensor<4, Bool>,
     dt: f32,
     steps: Vec<StepConstants>,
     chunk: M::ChunkConstants,
+    head: Option<M::HeadPlan>,
     dynamic: Option<DynamicRowsPlan<GatherPlan>>,
 }
 
@@ -861,8 +920,16 @@ impl<M: StreamingModel> LoopPlan<M> {
         layout: &CacheLayout,
         merged: &MergedContext,
         steps: usize,
+        state: Option<&Tensor<1>>,
+        head_in_loop: bool,
     ) -> Result<Self, StreamError> {
         let head = model.head_rows();
+        let head_plan = if head > 0 && head_in_loop {
+            let context = merged_rows(&lock(shared).cache, merged, 0)?;
+            Some(model.head_plan(state, &context, merged.first_dynamic_position())?)
+        } else {
+            None
+        };
         // Laid out once for the loop's 18 × steps attention calls (no per-call copy).
         let mask = reflex_kernels::attention_mask(mask_tensor(
             &expert_mask(layout, merged, model, head)?,
@@ -884,6 +951,7 @@ impl<M: StreamingModel> LoopPlan<M> {
             dt,
             steps,
             chunk,
+            head: head_plan,
             dynamic,
         })
     }
@@ -1005,3 +1073,7 @@ impl SuffixAttention for MergedAttention<'_> {
         attend_rows(q, mk, mv, &self.mask)
     }
 }
+
+#[cfg(test)]
+#[path = "policy_tests.rs"]
+mod tests;

@@ -16,7 +16,11 @@ pub struct ActTiming {
     pub prefill: Duration,
     /// The merge (gather of `P` and the window into the merged buffer, keys rotated).
     pub merge: Duration,
-    /// Per-chunk, timestep-independent work (SmolVLA: the state token and the cross K/V).
+    /// The state's check and the per-chunk, timestep-independent work (SmolVLA: the state token
+    /// and the cross K/V); for a replayed loop ([`StreamConfig::capture_loop`]) the check only,
+    /// the rest is in `denoise`.
+    ///
+    /// [`StreamConfig::capture_loop`]: super::StreamConfig::capture_loop
     pub prepare: Duration,
     /// The Euler loop.
     pub denoise: Duration,

@@ -113,6 +113,87 @@ fn a_new_layout_or_strategy_records_again() {
     assert_eq!(p.stats().loop_replays, 3);
 }
 
+/// SmolVLA's head rows run inside the recording, unchecked: its state is still checked every
+/// chunk, before any replay. A NaN or too long state is the same typed error at every chunk,
+/// recorded or not, and changes nothing (the next chunk replays and equals the plain policy's).
+#[test]
+fn a_bad_state_is_a_typed_error_at_every_chunk_even_replayed() {
+    use reflex_models::ModelError;
+    use reflex_models::streaming::StreamError;
+
+    let device = Device::flex();
+    let model = load_smolvla(&device);
+    let n = 2;
+    let cfg = config(model.as_ref(), n, 0);
+    let plain = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
+    let captured = StreamingPolicy::new(Arc::clone(&model), cfg.with_capture_loop(true)).unwrap();
+    let steps = steady_stream(model.as_ref(), 3 * n + 2, 13);
+    for (i, s) in steps.iter().enumerate() {
+        plain.observe(s.frame.clone()).unwrap();
+        captured.observe(s.frame.clone()).unwrap();
+        let good = s.state.clone().unwrap();
+        // One NaN among finite values.
+        let rest = good.clone().narrow(0, 1, good.dims()[0] - 1);
+        let nan = Tensor::cat(
+            vec![good.clone().narrow(0, 0, 1).mul_scalar(f32::NAN), rest],
+            0,
+        );
+        let long = Tensor::cat(vec![good.clone(); 5], 0);
+        let before = captured.stats();
+        assert!(
+            matches!(
+                captured.act(Some(&nan), s.noise.clone()),
+                Err(StreamError::Model(ModelError::NonFinite(_)))
+            ),
+            "chunk {i}: NaN state"
+        );
+        assert!(
+            matches!(
+                captured.act(Some(&long), s.noise.clone()),
+                Err(StreamError::Model(ModelError::Shape { .. }))
+            ),
+            "chunk {i}: long state"
+        );
+        assert_eq!(captured.stats(), before, "chunk {i}: nothing changed");
+        let p = plain.act(Some(&good), s.noise.clone()).unwrap();
+        let c = captured.act(Some(&good), s.noise.clone()).unwrap();
+        assert_bitwise(
+            &c.actions,
+            &p.actions,
+            &format!("chunk {i}: after the errors"),
+        );
+    }
+    // The errors neither recorded nor replayed: chunk n records, it and every later one replay.
+    let stats = captured.stats();
+    assert_eq!(stats.loop_captures, 1);
+    assert_eq!(stats.loop_replays, (steps.len() - n) as u64);
+}
+
+/// SmolVLA's head rows written before the loop and outside the recording
+/// (`StreamConfig::head_in_loop` off, the A/B's earlier form) give the recorded loop's actions
+/// bit for bit, chunk after chunk, and both record once.
+#[test]
+fn head_rows_outside_the_loop_give_the_same_actions() {
+    let device = Device::flex();
+    let model = load_smolvla(&device);
+    let n = 2;
+    let cfg = config(model.as_ref(), n, 0).with_capture_loop(true);
+    let inside = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
+    let outside = StreamingPolicy::new(Arc::clone(&model), cfg.with_head_in_loop(false)).unwrap();
+    for (i, s) in steady_stream(model.as_ref(), 3 * n + 1, 17)
+        .iter()
+        .enumerate()
+    {
+        inside.observe(s.frame.clone()).unwrap();
+        outside.observe(s.frame.clone()).unwrap();
+        let a = inside.act(s.state.as_ref(), s.noise.clone()).unwrap();
+        let b = outside.act(s.state.as_ref(), s.noise.clone()).unwrap();
+        assert_bitwise(&b.actions, &a.actions, &format!("chunk {i}"));
+    }
+    assert_eq!(inside.stats().loop_captures, 1);
+    assert_eq!(outside.stats().loop_captures, 1);
+}
+
 /// The captured frame encode (`StreamConfig::capture_observe`), with the loop captured too:
 /// bitwise the plain policy at every chunk while the pixels change (an encode fed stale pixels
 /// gives another frame's K/V, hence other actions), one recording, and every frame after the

@@ -27,6 +27,7 @@ struct Counting {
 impl StreamingModel for Counting {
     type ChunkState = <PiModel as StreamingModel>::ChunkState;
     type ChunkConstants = <PiModel as StreamingModel>::ChunkConstants;
+    type HeadPlan = <PiModel as StreamingModel>::HeadPlan;
 
     fn name(&self) -> &'static str {
         "counting pi0"
@@ -117,6 +118,22 @@ impl StreamingModel for Counting {
         position: usize,
     ) -> Result<Option<Vec<LayerKv>>> {
         self.inner.chunk_head(state, context, position)
+    }
+    fn head_plan(
+        &self,
+        state: Option<&Tensor<1>>,
+        context: &Context,
+        position: usize,
+    ) -> Result<Self::HeadPlan> {
+        self.inner.head_plan(state, context, position)
+    }
+    fn chunk_head_planned(
+        &self,
+        state: Option<&Tensor<1>>,
+        context: &Context,
+        plan: &Self::HeadPlan,
+    ) -> Result<Option<Vec<LayerKv>>> {
+        self.inner.chunk_head_planned(state, context, plan)
     }
     fn begin_chunk(
         &self,
