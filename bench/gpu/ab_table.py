@@ -5,8 +5,10 @@
 
 Reads ``DIR/ab_<run>_<round>.json`` (``reflex bench`` reports, one process per run and round)
 and prints, per run, the Reflex row's loop (``act_stages_ms.denoise``, the mean over the measured
-chunks), act p50 and chunk p50 of every round, their means, and the loop's and the chunk's
-ratio to the first RUN's means (above 1: slower than the first). Rounds interleave the runs,
+chunks), act p50 and chunk p50 of every round, their means, the loop's and the chunk's ratio to
+the first RUN's means (above 1: slower than the first), the mean ``prepare`` stage, and the
+distinct ``last_actions_fnv`` digests of the rounds (one digest for runs that must give the same
+bits, with one seed). Rounds interleave the runs,
 so the card's drift falls on all of them alike; only runs of the same call compare.
 """
 
@@ -20,7 +22,8 @@ from table import num
 
 
 def reflex_row(path):
-    """(loop ms, act p50 ms, chunk p50 ms) of the report's Reflex row, or None."""
+    """(loop ms, act p50 ms, chunk p50 ms, prepare ms, last actions' digest) of the report's
+    Reflex row, or None."""
     try:
         with open(path) as f:
             rep = json.load(f)
@@ -31,12 +34,18 @@ def reflex_row(path):
             continue
         st = r.get("act_stages_ms") or {}
         act, chunk = r.get("act_ms") or {}, r.get("chunk_ms") or {}
-        return num(st.get("denoise")), num(act.get("p50")), num(chunk.get("p50"))
+        return (
+            num(st.get("denoise")),
+            num(act.get("p50")),
+            num(chunk.get("p50")),
+            num(st.get("prepare")),
+            r.get("last_actions_fnv"),
+        )
     return None
 
 
 def rounds(d, run):
-    """[(round, (loop, act, chunk))] in round order."""
+    """[(round, (loop, act, chunk, prepare, digest))] in round order."""
     out = []
     for p in glob.glob(os.path.join(d, f"ab_{run}_*.json")):
         m = re.fullmatch(rf"ab_{re.escape(run)}_(\d+)\.json", os.path.basename(p))
@@ -57,8 +66,8 @@ def fmt(x, spec=".3f"):
 
 def table(d, runs):
     lines = [
-        "| run | rounds | loop ms per round | loop mean | act p50 mean | chunk p50 mean | loop ÷ first | chunk ÷ first |",
-        "|---|---|---|---|---|---|---|---|",
+        "| run | rounds | loop ms per round | loop mean | act p50 mean | chunk p50 mean | loop ÷ first | chunk ÷ first | prepare mean | last actions (FNV) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     base = None
     for run in runs:
@@ -66,13 +75,15 @@ def table(d, runs):
         loop = mean([r[1][0] for r in rs])
         act = mean([r[1][1] for r in rs])
         chunk = mean([r[1][2] for r in rs])
+        prepare = mean([r[1][3] for r in rs])
+        digests = " / ".join(dict.fromkeys(r[1][4] for r in rs if r[1][4])) or "–"
         if base is None:
             base = (loop, chunk)
         ratio = [None if b in (None, 0) or x is None else x / b for x, b in zip((loop, chunk), base)]
         per = " / ".join(fmt(r[1][0]) for r in rs) or "not run"
         lines.append(
             f"| {run} | {len(rs)} | {per} | {fmt(loop)} | {fmt(act, '.2f')} | {fmt(chunk, '.2f')} "
-            f"| {fmt(ratio[0])} | {fmt(ratio[1])} |"
+            f"| {fmt(ratio[0])} | {fmt(ratio[1])} | {fmt(prepare, '.2f')} | {digests} |"
         )
     return "\n".join(lines)
 

@@ -360,6 +360,16 @@ impl<M: StreamingModel + 'static> Lockstep<M> {
         self.policies[i].stats().frame_encodes as f64 / self.steps as f64
     }
 
+    /// FNV-1a (64-bit, hex) of the bits of policy `i`'s last actions: equal across processes
+    /// exactly when the last chunk's actions are, so two runs of one seed can be compared.
+    pub(crate) fn last_actions_fnv(&self, i: usize) -> String {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in self.last[i].iter().flat_map(|v| v.to_bits().to_le_bytes()) {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        format!("{h:016x}")
+    }
+
     /// Mean squared difference of policy `i`'s actions from the oracle's.
     pub(crate) fn mse(&self, i: usize) -> f64 {
         self.sq_diff[i] / self.values.max(1) as f64

@@ -75,6 +75,11 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert_eq!(by("Reflex")["mse_vs_oracle"], 0.0);
     assert!(by("NaiveCache")["mse_vs_oracle"].as_f64().unwrap() > 0.0);
     assert_eq!(by("Reflex")["act_ms"]["count"], 4);
+    // Reflex's last actions have Standard's bits, NaiveCache's do not.
+    let fnv = |s: &str| by(s)["last_actions_fnv"].as_str().unwrap().to_string();
+    assert_eq!(fnv("Reflex"), fnv("Standard"));
+    assert_ne!(fnv("NaiveCache"), fnv("Standard"));
+    assert_eq!(fnv("Reflex").len(), 16);
     assert_eq!(j["window_sweep"].as_array().unwrap().len(), 2);
     // The planner knob is reported as set (the CPU never runs the kernel it plans).
     assert_eq!(j["attn_ctas_per_sm"], 3);

@@ -200,6 +200,9 @@ pub struct InferenceRow {
     pub mse_vs_oracle: f64,
     /// Largest |difference| against Standard's.
     pub max_abs_vs_oracle: f64,
+    /// FNV-1a of the last chunk's action bits (hex): compares two runs of one seed, e.g. an
+    /// A/B's two forms, which must give the same bits.
+    pub last_actions_fnv: String,
 }
 
 /// The mean split of an `act` call, ms (each stage waited for on the device).
@@ -511,6 +514,7 @@ fn go<M: StreamingModel + 'static>(
             cache_bytes: p.memory_report().total_bytes,
             mse_vs_oracle: lock.mse(i),
             max_abs_vs_oracle: lock.max_abs_diff(i),
+            last_actions_fnv: lock.last_actions_fnv(i),
         })
         .collect();
     if args.profile_chunk {
