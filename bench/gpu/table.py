@@ -684,13 +684,13 @@ def targets(table, reports):
     if rx10 and r1:
         if r1.get("chunk_p50") is not None and rx10.get("chunk_p50"):
             q = rx10["chunk_p50"] / r1["chunk_p50"]
-            lines.append(f"Reflex N=10 within {TARGET_N10_VS_N1:g}× of Reflex N=1: {rx10['chunk_p50']:.2f} ÷ {r1['chunk_p50']:.2f} ms = {q:.2f}× (chunk p50, separate runs): {verdict(q <= TARGET_N10_VS_N1)}.")
+            lines.append(f"Reflex N=10 within {TARGET_N10_VS_N1:g}× of Reflex N=1: {rx10['chunk_p50']:.2f} ÷ {r1['chunk_p50']:.2f} ms = {q:.3f}× (chunk p50, separate runs): {verdict(q <= TARGET_N10_VS_N1)}.")
         else:
             rep = reports.get("pi0") or {}
             pts = {p.get("window"): pct(p.get("reflex_ms"), "p50") for p in rep.get("window_sweep") or []}
             if pts.get(10) and pts.get(1):
                 q = pts[10] / pts[1]
-                lines.append(f"Reflex N=10 within {TARGET_N10_VS_N1:g}× of Reflex N=1: act alone in the pi0 run's N sweep {pts[10]:.2f} ÷ {pts[1]:.2f} ms = {q:.2f}× (act basis; no N=1 chunk): {verdict(q <= TARGET_N10_VS_N1)} on act.")
+                lines.append(f"Reflex N=10 within {TARGET_N10_VS_N1:g}× of Reflex N=1: act alone in the pi0 run's N sweep {pts[10]:.2f} ÷ {pts[1]:.2f} ms = {q:.3f}× (act basis; no N=1 chunk): {verdict(q <= TARGET_N10_VS_N1)} on act.")
             else:
                 lines.append(f"Reflex N=10 within {TARGET_N10_VS_N1:g}× of Reflex N=1: **not measured**.")
     else:
