@@ -54,9 +54,11 @@
 #                     pi0_mk480 N=10 with attention splits of >= 240 / 480 keys, pi0_n1_c4 / pi0_c4
 #                     N=1 / N=10 with the attention's scores in four mma chains, pi0_ctas1 /
 #                     pi0_n1_ctas1 with the attention planner at 1 CTA per SM, pi0_n1_lanes /
-#                     pi0_lanes with the attention combine over lanes, pi0_n1_cs / pi0_cs with one
-#                     lane, the default; pi0_n1_kvpf / pi0_kvpf with the attention's K/V
-#                     prefetched into L2, pi0_n1_kvpf_lanes / pi0_kvpf_lanes with both;
+#                     pi0_lanes with the attention combine over lanes (the default since
+#                     2026-12-22, from 16 splits), pi0_n1_cs / pi0_cs with one lane;
+#                     pi0_n1_kvpf / pi0_kvpf with the attention's K/V prefetched into L2
+#                     (pi0_n1_kvpf_lanes / pi0_kvpf_lanes: the same, named from before the
+#                     lanes default);
 #                     smolvla_hout with SmolVLA's head rows outside the loop's graph)
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
@@ -364,8 +366,9 @@ run_spec() {
         pi0_lanes) spec_n10 --attn-combine lanes ;;
         pi0_n1_cs) spec_n1 --attn-combine single ;;
         pi0_cs) spec_n10 --attn-combine single ;;
-        # pi0_n1 / pi0 at N=10 / SmolVLA with each attention CTA first asking L2 for its share
-        # of its split's K and V (--attn-kv-prefetch on; off by default until measured).
+        # pi0_n1 / pi0 at N=10 with each attention CTA first asking L2 for its share of its
+        # split's K and V (--attn-kv-prefetch on; off by default: 1.018x slower at N=10 on an
+        # H100, 2026-12-22). The _lanes runs pass --attn-combine lanes too (the default since).
         pi0_n1_kvpf) spec_n1 --attn-kv-prefetch on ;;
         pi0_kvpf) spec_n10 --attn-kv-prefetch on ;;
         pi0_n1_kvpf_lanes) spec_n1 --attn-kv-prefetch on --attn-combine lanes ;;

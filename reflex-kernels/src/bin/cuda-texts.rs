@@ -47,8 +47,8 @@ fn gemm_cluster(
 }
 
 /// The loop's attention (`TcAttentionPlan::pi0_expert`) with the kernel's variant switches; the
-/// 16-bit-partial variants (the default's) with the combine over several lanes, the others with
-/// one lane per output, so both combines compile.
+/// 16-bit-partial variants (the default's) with the combine over lanes (8 at N=10; N=1's 8
+/// splits keep one), the others with one lane per output, so both combines compile.
 fn pi0_attention(tk: usize, part16: bool, chains4: bool, db: bool) -> TcAttentionPlan {
     TcAttentionPlan::pi0_expert(tk, SMS * ATTN_CTAS_PER_SM)
         .with_part16(part16)

@@ -1464,8 +1464,6 @@ fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T)
     y
 }
 
-/// `f` with the attention's combine spreading each output's splits over lanes (off by
-/// default), the switch restored after.
 /// Runs `f` with the attention's K/V prefetch on, then restores the switch.
 fn kv_prefetch<T>(f: impl FnOnce() -> T) -> T {
     let was = reflex_kernels::attention_kv_prefetch();

@@ -474,6 +474,7 @@ extern "C" __global__ void __launch_bounds__(256)
     // time, the combine took 4.4 µs for 8 splits on an H100 (load latency, not bandwidth). Hence a
     // trip count known at compile time: a loop from `lane` in steps of CLANES took 3.2 µs with 2
     // lanes for Pi0 N=1's 8 splits against 1.9 µs with one (H100), likely for want of unrolling.
+    // This form, 8 lanes over N=10's 36 splits, made that loop 1.023× faster (H100).
     constexpr int PER_LANE = (SPLITS + CLANES - 1) / CLANES;
     float mmax = START_MAX;
 #pragma unroll 8

@@ -31,13 +31,16 @@ use reflex_cache::MergedContext;
 use super::Strategy;
 
 /// What a recorded graph is valid for: the same merged layout (validity and positions), the
-/// same strategy and step count, a state of the same length, the same thread (a replay runs on
+/// same strategy and step count, a state of the same length and dtype, the same thread (a replay runs on
 /// the stream it was recorded on, and the input refreshes must too) and the same merged buffers.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub(super) struct LoopKey {
     pub strategy: Strategy,
     pub merged: MergedContext,
     pub state_len: Option<usize>,
+    /// The state's dtype: the recorded input buffer has the first state's, and a refresh
+    /// writes in place.
+    pub state_dtype: Option<burn::tensor::DType>,
     pub steps: usize,
     pub relocations: u64,
     pub thread: ThreadId,

@@ -21,10 +21,11 @@
 //!   loop). The chunk lists the `seq_id`s its merge saw and the time spent in prefill / merge /
 //!   prepare / denoise ([`ActTiming`]).
 //! - [`StreamConfig::capture_loop`]: the work after the merge (`D`'s head rows included; the
-//!   state's check, a device read, runs before) is recorded once per merged layout (the second chunk that sees it) with `burn::tensor::capture` and
-//!   replayed for every later chunk: one CUDA graph launch instead of the loop's kernel launches,
-//!   bitwise the plain loop (checked on CPU by the tests, on the GPU by `reflex selftest`). The
-//!   noise and the state are copied into buffers the recording owns; the merge runs outside it.
+//!   state's check, a device read, runs before) is recorded once per merged layout (the second
+//!   chunk that sees it) with `burn::tensor::capture` and replayed for every later chunk: one
+//!   CUDA graph launch instead of the loop's kernel launches, bitwise the plain loop (checked on
+//!   CPU by the tests, on the GPU by `reflex selftest`). The noise and the state are copied into
+//!   buffers the recording owns; the merge runs outside it.
 //!   [`StreamingPolicy::loop_graph`] and [`PolicyStats::loop_replays`] tell what ran.
 //! - [`StreamConfig::capture_observe`]: `observe`'s frame encode is recorded the same way, once
 //!   per frame layout (`FrameLocal`), its pixels and token ids copied into buffers the recording

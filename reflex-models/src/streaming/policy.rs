@@ -581,8 +581,8 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         let _a = lock(&self.act_lock);
         let model = self.model.as_ref();
         let t = Instant::now();
-        // The state's only check: a device read, so never inside a recorded loop, which reads
-        // the state unchecked.
+        // The state's check (a device read) before any loop work: a recorded loop reads the
+        // state unchecked.
         model.check_state(state)?;
         let checked = t.elapsed();
         let x = model.resolve_noise(noise)?;
@@ -659,11 +659,12 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         })
     }
 
-    /// The per-chunk work (`D`'s head rows included) and the Euler loop over the merged buffer,
-    /// as recorded graph replays when [`StreamConfig::capture_loop`] is on and the key was seen
+    /// The per-chunk work (`D`'s head rows included, unless [`StreamConfig::head_in_loop`] is
+    /// off: then they are written first, directly) and the Euler loop over the merged buffer, as
+    /// recorded graph replays when [`StreamConfig::capture_loop`] is on and the key was seen
     /// before, else directly. `state` was checked by `act` (in `checked`). Returns the actions
-    /// and the prepare / loop times: a replay's prepare is `checked` only, the rest is in the
-    /// replay.
+    /// and the prepare / loop times: a replay's prepare is `checked` (and the direct head rows)
+    /// only, the rest is in the replay.
     fn denoise(
         &self,
         state: Option<&Tensor<1>>,
@@ -676,14 +677,14 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         // The A/B's earlier form: the head rows first, outside any recording.
         let in_loop = self.config.head_in_loop;
         let t = Instant::now();
-        if !in_loop {
+        if !in_loop && model.head_rows() > 0 {
             write_head_direct(model, &self.state, merged, state)?;
+            lock(&self.state).stats.head_writes_outside += 1;
             self.settle()?;
         }
         let checked = checked + t.elapsed();
-        let plain = |x| {
-            let t = Instant::now();
-            let plan = LoopPlan::new(
+        let new_plan = || {
+            LoopPlan::new(
                 model,
                 &self.state,
                 &self.layout,
@@ -691,7 +692,11 @@ impl<M: StreamingModel> StreamingPolicy<M> {
                 self.steps,
                 state,
                 in_loop,
-            )?;
+            )
+        };
+        let plain = |x| {
+            let t = Instant::now();
+            let plan = new_plan()?;
             let plan_time = t.elapsed();
             chunk_loop(
                 model,
@@ -712,6 +717,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
             strategy,
             merged: merged.clone(),
             state_len: state.map(|s| s.dims()[0]),
+            state_dtype: state.map(|s| s.dtype()),
             steps: self.steps,
             relocations: lock(&self.state).cache.merged_relocations(),
             thread: std::thread::current().id(),
@@ -733,15 +739,7 @@ impl<M: StreamingModel> StreamingPolicy<M> {
         // Second chunk of this key: record, then replay for this chunk's actions.
         let inputs = Arc::new(Mutex::new(LoopInputs::copy_of(&x, state)));
         // Made here, outside the recording: the graph reads these buffers, it does not upload them.
-        let plan = LoopPlan::new(
-            model,
-            &self.state,
-            &self.layout,
-            merged,
-            self.steps,
-            state,
-            in_loop,
-        )?;
+        let plan = new_plan()?;
         let run: LoopFn = {
             let (model, shared, inputs) = (
                 Arc::clone(&self.model),
@@ -827,9 +825,6 @@ fn write_head_direct<M: StreamingModel>(
     merged: &MergedContext,
     state: Option<&Tensor<1>>,
 ) -> Result<(), StreamError> {
-    if model.head_rows() == 0 {
-        return Ok(());
-    }
     let context = merged_rows(&lock(shared).cache, merged, 0)?;
     let head_kv = model.chunk_head(state, &context, merged.first_dynamic_position())?;
     drop(context);

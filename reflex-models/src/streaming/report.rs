@@ -17,10 +17,11 @@ pub struct ActTiming {
     /// The merge (gather of `P` and the window into the merged buffer, keys rotated).
     pub merge: Duration,
     /// The state's check and the per-chunk, timestep-independent work (SmolVLA: the state token
-    /// and the cross K/V); for a replayed loop ([`StreamConfig::capture_loop`]) the check only,
-    /// the rest is in `denoise`.
+    /// and the cross K/V); for a replayed loop ([`StreamConfig::capture_loop`]) the check only
+    /// (and the head rows with [`StreamConfig::head_in_loop`] off), the rest is in `denoise`.
     ///
     /// [`StreamConfig::capture_loop`]: super::StreamConfig::capture_loop
+    /// [`StreamConfig::head_in_loop`]: super::StreamConfig::head_in_loop
     pub prepare: Duration,
     /// The Euler loop.
     pub denoise: Duration,
@@ -100,6 +101,10 @@ pub struct PolicyStats {
     pub encode_captures: u64,
     /// Frames whose encode ran as a replay of a recorded graph (the recording frame included).
     pub encode_replays: u64,
+    /// Chunks whose head rows of `D` (SmolVLA's state token) were written before the loop,
+    /// outside any recording ([`StreamConfig::head_in_loop`](super::StreamConfig::head_in_loop)
+    /// off).
+    pub head_writes_outside: u64,
 }
 
 /// Bytes held per region of the policy's state (persistent buffers only; the transient

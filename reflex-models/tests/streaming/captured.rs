@@ -192,6 +192,48 @@ fn head_rows_outside_the_loop_give_the_same_actions() {
     }
     assert_eq!(inside.stats().loop_captures, 1);
     assert_eq!(outside.stats().loop_captures, 1);
+    // The two forms really ran: every chunk's head rows outside the loop, or none.
+    assert_eq!(inside.stats().head_writes_outside, 0);
+    assert_eq!(outside.stats().head_writes_outside, (3 * n + 1) as u64);
+}
+
+/// A state of another dtype (same length) records again rather than replaying into the
+/// recorded input buffer, and its actions stay the plain policy's.
+#[test]
+fn a_state_of_another_dtype_records_again() {
+    use burn::tensor::DType;
+
+    let device = Device::flex();
+    let model = load_smolvla(&device);
+    let n = 2;
+    let cfg = config(model.as_ref(), n, 0);
+    let plain = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
+    let captured = StreamingPolicy::new(Arc::clone(&model), cfg.with_capture_loop(true)).unwrap();
+    let steps = steady_stream(model.as_ref(), 2 * n + 2, 19);
+    for (i, s) in steps.iter().enumerate() {
+        plain.observe(s.frame.clone()).unwrap();
+        captured.observe(s.frame.clone()).unwrap();
+        // The last chunk's state in f16, the others in f32.
+        let state = s.state.clone().map(|t| {
+            if i + 1 == steps.len() {
+                t.cast(DType::F16)
+            } else {
+                t
+            }
+        });
+        let before = captured.stats().loop_replays;
+        let p = plain.act(state.as_ref(), s.noise.clone()).unwrap();
+        let c = captured.act(state.as_ref(), s.noise.clone()).unwrap();
+        assert_bitwise(&c.actions, &p.actions, &format!("chunk {i}"));
+        if i + 1 == steps.len() {
+            assert_eq!(
+                captured.stats().loop_replays,
+                before,
+                "an f16 state: no replay"
+            );
+        }
+    }
+    assert_eq!(captured.stats().loop_captures, 1);
 }
 
 /// The captured frame encode (`StreamConfig::capture_observe`), with the loop captured too:
