@@ -1,5 +1,5 @@
-//! What `reflex run` and `reflex bench` share: the loaded checkpoint's facts ([`Setup`]) and
-//! several strategies fed one stream in lockstep ([`Lockstep`]).
+//! What `reflex run` and `reflex bench` share: the loaded checkpoint's facts (`Setup`) and
+//! several strategies fed one stream in lockstep (`Lockstep`).
 
 use std::sync::Arc;
 

@@ -550,14 +550,15 @@ pub struct StepConstants {
     /// condition depends on `t` alone, so the GEMVs run here once instead of in every step);
     /// empty otherwise, and a step then computes them itself.
     ///
-    /// [`Decoder::modulations`]: crate::nn::Decoder::modulations
+    /// [`Decoder::modulations`]: crate::nn::decoder::Decoder::modulations
     pub modulations: Vec<Tensor<2>>,
 }
 
 /// The attention of the expert's suffix in layer `layer`, given its rotated queries
 /// `[S, H, hd]`, rotated keys and values `[S, kvh, hd]`; returns `[S, H, hd]`. Implementations
 /// attend the valid context keys and the suffix by the model's [`reflex_cache::SuffixRule`],
-/// through [`dynamic_attention`] ([`attention`]'s ops on CPU, the fused kernel on CUDA).
+/// through [`dynamic_attention`] ([`reflex_kernels::reference::attention`]'s ops on CPU, the
+/// fused kernel on CUDA).
 pub trait SuffixAttention {
     /// Attends for one layer.
     fn attend(
