@@ -59,6 +59,7 @@
 #                     pi0_n1_kvpf / pi0_kvpf with the attention's K/V prefetched into L2
 #                     (pi0_n1_kvpf_lanes / pi0_kvpf_lanes: the same, named from before the
 #                     lanes default);
+#                     pi0_n1_mla / pi0_mla with the attention's mask loaded a tile ahead;
 #                     smolvla_hout with SmolVLA's head rows outside the loop's graph)
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
@@ -369,6 +370,10 @@ run_spec() {
         # pi0_n1 / pi0 at N=10 with each attention CTA first asking L2 for its share of its
         # split's K and V (--attn-kv-prefetch on; off by default: 1.018x slower at N=10 on an
         # H100, 2026-12-22). The _lanes runs pass --attn-combine lanes too (the default since).
+        # pi0_n1 / pi0 at N=10 with each tile's mask bytes loaded during the tile before
+        # (--attn-mask-lookahead on; off by default, not yet measured).
+        pi0_n1_mla) spec_n1 --attn-mask-lookahead on ;;
+        pi0_mla) spec_n10 --attn-mask-lookahead on ;;
         pi0_n1_kvpf) spec_n1 --attn-kv-prefetch on ;;
         pi0_kvpf) spec_n10 --attn-kv-prefetch on ;;
         pi0_n1_kvpf_lanes) spec_n1 --attn-kv-prefetch on --attn-combine lanes ;;

@@ -16,6 +16,7 @@ static ATTN_PART16: AtomicBool = AtomicBool::new(true);
 static ATTN_CHAINS4: AtomicBool = AtomicBool::new(false);
 static ATTN_COMBINE_LANES: AtomicBool = AtomicBool::new(true);
 static ATTN_KV_PREFETCH: AtomicBool = AtomicBool::new(false);
+static ATTN_MASK_LOOKAHEAD: AtomicBool = AtomicBool::new(false);
 static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(true);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
@@ -151,6 +152,19 @@ pub fn set_attention_kv_prefetch(enabled: bool) {
 /// Whether the attention prefetches its K and V into L2 (see [`set_attention_kv_prefetch`]).
 pub fn attention_kv_prefetch() -> bool {
     ATTN_KV_PREFETCH.load(Ordering::Relaxed)
+}
+
+/// Whether the tensor-core attention loads each tile's mask bytes during the tile before
+/// (kept in registers), instead of at the tile's start, where only S hides their latency. Off
+/// by default: not yet measured on a GPU. The bits do not change. An A/B knob (`reflex bench
+/// --attn-mask-lookahead on`).
+pub fn set_attention_mask_lookahead(enabled: bool) {
+    ATTN_MASK_LOOKAHEAD.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the attention loads its mask a tile ahead (see [`set_attention_mask_lookahead`]).
+pub fn attention_mask_lookahead() -> bool {
+    ATTN_MASK_LOOKAHEAD.load(Ordering::Relaxed)
 }
 
 /// Whether the tensor-core attention runs its double-buffered kernel (half of Q in registers, two

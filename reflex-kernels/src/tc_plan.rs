@@ -312,6 +312,9 @@ pub struct TcAttentionPlan {
     /// Each CTA first asks L2 for its share of the split's K and V past the first tile
     /// ([`crate::set_attention_kv_prefetch`]).
     pub kv_prefetch: bool,
+    /// Each tile's mask bytes are loaded during the tile before
+    /// ([`crate::set_attention_mask_lookahead`]).
+    pub mask_lookahead: bool,
 }
 
 /// Most lanes the combine spreads one output's splits over.
@@ -370,6 +373,7 @@ impl TcAttentionPlan {
             double_buffer: false,
             combine_lanes: 1,
             kv_prefetch: false,
+            mask_lookahead: false,
         })
     }
 
@@ -421,6 +425,15 @@ impl TcAttentionPlan {
     pub fn with_kv_prefetch(self, kv_prefetch: bool) -> Self {
         Self {
             kv_prefetch,
+            ..self
+        }
+    }
+
+    /// The same plan with each tile's mask bytes loaded a tile ahead (`true`) or at the tile's
+    /// start. The same bits either way.
+    pub fn with_mask_lookahead(self, mask_lookahead: bool) -> Self {
+        Self {
+            mask_lookahead,
             ..self
         }
     }
@@ -514,6 +527,7 @@ impl TcAttentionPlan {
             ("CHAINS4", self.chains4 as usize),
             ("CLANES", self.combine_lanes),
             ("KVPF", self.kv_prefetch as usize),
+            ("MASKLA", self.mask_lookahead as usize),
         ];
         for (k, v) in values {
             text += &format!("#define {k} {v}\n");
@@ -777,5 +791,9 @@ mod tests {
         assert!(text.contains("#define KVPF 0\n"));
         let pf = pi0_attention(611).with_kv_prefetch(true).defines();
         assert_eq!(pf, text.replace("#define KVPF 0\n", "#define KVPF 1\n"));
+        // So is the mask's lookahead.
+        assert!(text.contains("#define MASKLA 0\n"));
+        let la = pi0_attention(611).with_mask_lookahead(true).defines();
+        assert_eq!(la, text.replace("#define MASKLA 0\n", "#define MASKLA 1\n"));
     }
 }

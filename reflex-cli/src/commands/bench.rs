@@ -103,6 +103,11 @@ pub struct BenchArgs {
     /// off). An A/B knob.
     #[arg(long, value_enum)]
     pub attn_kv_prefetch: Option<OnOff>,
+    /// The tensor-core attention loads each tile's mask bytes during the tile before (`on`) or
+    /// at the tile's start (`off`). Default: the library's
+    /// (`reflex_kernels::attention_mask_lookahead`, off). An A/B knob.
+    #[arg(long, value_enum)]
+    pub attn_mask_lookahead: Option<OnOff>,
     /// The tensor-core GEMM's A/B knobs.
     #[command(flatten)]
     pub gemm_args: crate::kernel_args::GemmArgs,
@@ -306,6 +311,8 @@ pub struct BenchReport {
     pub attn_combine_lanes: bool,
     /// Whether the attention prefetched its split's K and V into L2 (`--attn-kv-prefetch`).
     pub attn_kv_prefetch: bool,
+    /// Whether the attention loaded its mask a tile ahead (`--attn-mask-lookahead`).
+    pub attn_mask_lookahead: bool,
     /// Whether the head rows of `D` were written inside the loop's work (`--head-outside-loop`
     /// off).
     pub head_in_loop: bool,
@@ -348,7 +355,7 @@ pub enum AttnCombine {
     Lanes,
 }
 
-/// `--attn-kv-prefetch`.
+/// `--attn-kv-prefetch`, `--attn-mask-lookahead`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum OnOff {
     /// Switched on.
@@ -421,6 +428,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     }
     if let Some(p) = args.attn_kv_prefetch {
         reflex_kernels::set_attention_kv_prefetch(p == OnOff::On);
+    }
+    if let Some(p) = args.attn_mask_lookahead {
+        reflex_kernels::set_attention_mask_lookahead(p == OnOff::On);
     }
     args.gemm_args.apply();
     let (setup, model) = match &args.random {
@@ -626,6 +636,7 @@ fn go<M: StreamingModel + 'static>(
         attn_double_buffer: reflex_kernels::attention_double_buffer(),
         attn_combine_lanes: reflex_kernels::attention_combine_lanes(),
         attn_kv_prefetch: reflex_kernels::attention_kv_prefetch(),
+        attn_mask_lookahead: reflex_kernels::attention_mask_lookahead(),
         head_in_loop: !args.head_outside_loop,
         gemm_cluster_reduce: reflex_kernels::gemm_cluster_reduce(),
         gemm_glu: reflex_kernels::gemm_glu(),

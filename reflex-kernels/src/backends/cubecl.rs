@@ -893,6 +893,7 @@ fn attention(
                 .with_double_buffer(crate::attention_double_buffer())
                 .with_combine_lanes(crate::attention_combine_lanes())
                 .with_kv_prefetch(crate::attention_kv_prefetch())
+                .with_mask_lookahead(crate::attention_mask_lookahead())
         })
     {
         let out = empty_like(&q, vec![b, tq, h, hd], q.dtype);

@@ -103,9 +103,16 @@ fn main() {
                 plan.defines() + COMMON + ATTENTION,
             ));
         }
-        // With the K/V prefetch, on both kernels.
-        for (db, v) in [(false, "_p16pf"), (true, "_dbp16pf")] {
-            let plan = pi0_attention(tk, true, false, db).with_kv_prefetch(true);
+        // With the K/V prefetch, and with the mask a tile ahead, on both kernels.
+        for (db, pf, v) in [
+            (false, true, "_p16pf"),
+            (true, true, "_dbp16pf"),
+            (false, false, "_p16mla"),
+            (true, false, "_dbp16mla"),
+        ] {
+            let plan = pi0_attention(tk, true, false, db)
+                .with_kv_prefetch(pf)
+                .with_mask_lookahead(!pf);
             cases.push((
                 format!("attention_{n}{v}"),
                 plan.defines() + COMMON + ATTENTION,

@@ -855,17 +855,28 @@ impl Suite {
                     combine_lanes(false, || variant(true, false, true)),
                 ),
             ];
-            // K and V prefetched into L2 (`set_attention_kv_prefetch`): a hint, so the same bits
-            // as without it, on both kernels.
+            // K and V prefetched into L2 (`set_attention_kv_prefetch`): a hint; the mask loaded
+            // a tile ahead (`set_attention_mask_lookahead`): the same values. So the same bits as
+            // without either, on both kernels.
             let prefetched = [
                 (
-                    "double-buffered",
+                    "double-buffered: K/V prefetch",
                     kv_prefetch(|| variant(true, false, true)),
                     variant(true, false, true),
                 ),
                 (
-                    "single-buffered",
+                    "single-buffered: K/V prefetch",
                     kv_prefetch(|| variant(true, false, false)),
+                    variant(true, false, false),
+                ),
+                (
+                    "double-buffered: mask lookahead",
+                    mask_lookahead(|| variant(true, false, true)),
+                    variant(true, false, true),
+                ),
+                (
+                    "single-buffered: mask lookahead",
+                    mask_lookahead(|| variant(true, false, false)),
                     variant(true, false, false),
                 ),
             ];
@@ -920,7 +931,7 @@ impl Suite {
             for (label, got, plain) in &prefetched {
                 self.record_tol(
                     "dynamic_attention",
-                    format!("{tk} keys, {label}: K/V prefetch bits"),
+                    format!("{tk} keys, {label} bits"),
                     dtype,
                     got,
                     plain,
@@ -1461,6 +1472,15 @@ fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T)
     reflex_kernels::set_gemm_cluster_reduce(was.0);
     reflex_kernels::set_gemm_glu(was.1);
     reflex_kernels::set_gemm_ctas_per_sm(was.2);
+    y
+}
+
+/// Runs `f` with the attention's mask lookahead on, then restores the switch.
+fn mask_lookahead<T>(f: impl FnOnce() -> T) -> T {
+    let was = reflex_kernels::attention_mask_lookahead();
+    reflex_kernels::set_attention_mask_lookahead(true);
+    let y = f();
+    reflex_kernels::set_attention_mask_lookahead(was);
     y
 }
 

@@ -16,14 +16,15 @@
 // split), SPLITS, F16 (0 = bf16), PART16 (1: the split partials are stored normalised in the
 // operand type, half the bytes of f32), CHAINS4 (1: S in four mma chains, not two), CLANES (the
 // combine's lanes per output: 1, 2, 4 or 8), KVPF (1: each CTA first asks L2 for a share of its
-// split's K and V past the first tile). Head rows must be 16-byte aligned (the host checks).
+// split's K and V past the first tile), MASKLA (1: each tile's mask bytes are loaded during the
+// tile before). Head rows must be 16-byte aligned (the host checks).
 
 #if !defined(HD) || !defined(HDP) || !defined(G) || !defined(TQ) || !defined(TK) || \
     !defined(KVH) || !defined(BATCH) || !defined(QS0) || !defined(QS1) || !defined(QS2) || \
     !defined(KS0) || !defined(KS1) || !defined(KS2) || !defined(VS0) || !defined(VS1) || \
     !defined(VS2) || !defined(HAS_MASK) || !defined(MASK_T) || !defined(MASK_BS) || \
     !defined(PER) || !defined(SPLITS) || !defined(F16) || !defined(PART16) || !defined(CHAINS4) || \
-    !defined(CLANES) || !defined(KVPF)
+    !defined(CLANES) || !defined(KVPF) || !defined(MASKLA)
 #error "attention_tc.cu: the host defines every parameter (tc_plan.rs)"
 #endif
 
@@ -115,6 +116,34 @@ __device__ __forceinline__ u32 tile_mask(const MASK_T* __restrict__ mask, u32 b,
         }
     return bits;
 }
+
+#if HAS_MASK && MASKLA
+// tile_mask in two halves, for a load one tile ahead: the raw bytes (0 past ROWS or kend), kept
+// in registers through the tile before, then their bits. The loads' latency then hides behind a
+// whole tile's work instead of S alone.
+struct MaskBytes {
+    u32 v[8];
+};
+__device__ __forceinline__ void load_mask_bytes(MaskBytes& m, const MASK_T* __restrict__ mask,
+                                                u32 b, u32 row0, u32 k0, u32 kend, u32 t4) {
+#pragma unroll
+    for (int j = 0; j < 2; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) {
+            const u32 key = k0 + j * 8 + 2 * t4 + (e & 1);
+            const u32 row = row0 + (e >= 2 ? 8 : 0);
+            m.v[j * 4 + e] = row < ROWS && key < kend
+                                 ? (u32)mask[(size_t)b * MASK_BS + (size_t)(row / G) * TK + key]
+                                 : 0u;
+        }
+}
+__device__ __forceinline__ u32 mask_bits(const MaskBytes& m) {
+    u32 bits = 0;
+#pragma unroll
+    for (int i = 0; i < 8; ++i) bits |= (u32)(m.v[i] != 0) << i;
+    return bits;
+}
+#endif
 
 // Scale, mask, online softmax of one tile's scores (rows g: elements 0,1; g + 8: 2,3): `s` becomes
 // P, and the running max `m`, sum `l` and output `o` are rescaled to the new max.
@@ -284,10 +313,18 @@ extern "C" __global__ void __launch_bounds__(128)
     prefetch_kv(k, v, b, kh, kbeg + KT, kend, tid);
 #endif
 
+#if HAS_MASK && MASKLA
+    MaskBytes mb;
+    load_mask_bytes(mb, mask, b, row0, kbeg, kend, t4);
+#endif
     for (u32 k0 = kbeg; k0 < kend; k0 += KT) {
         const u32 kn = k0 + KT;
-        // This tile's mask bytes, read before the wait so their latency hides behind it.
-#if HAS_MASK
+        // This tile's mask bytes, read before the wait so their latency hides behind it (with
+        // MASKLA, read during the tile before, and the next tile's issued here).
+#if HAS_MASK && MASKLA
+        const u32 masked = mask_bits(mb);
+        if (kn < kend) load_mask_bytes(mb, mask, b, row0, kn, kend, t4);
+#elif HAS_MASK
         const u32 masked = tile_mask(mask, b, row0, k0, kend, t4);
 #else
         const u32 masked = 0;
@@ -396,8 +433,15 @@ extern "C" __global__ void __launch_bounds__(128)
     const u32 row0 = rb + warp * 16 + c.g;
 
     u32 cur = 1;
+#if HAS_MASK && MASKLA
+    MaskBytes mb;
+    load_mask_bytes(mb, mask, b, row0, kbeg, kend, t4);
+#endif
     for (u32 k0 = kbeg; k0 < kend; k0 += KT) {
-#if HAS_MASK
+#if HAS_MASK && MASKLA
+        const u32 masked = mask_bits(mb);
+        if (k0 + KT < kend) load_mask_bytes(mb, mask, b, row0, k0 + KT, kend, t4);
+#elif HAS_MASK
         const u32 masked = tile_mask(mask, b, row0, k0, kend, t4);
 #else
         const u32 masked = 0;
