@@ -120,7 +120,8 @@ __device__ __forceinline__ u32 tile_mask(const MASK_T* __restrict__ mask, u32 b,
 #if HAS_MASK && MASKLA
 // tile_mask in two halves, for a load one tile ahead: the raw bytes (0 past ROWS or kend), kept
 // in registers through the tile before, then their bits. The loads' latency then hides behind a
-// whole tile's work instead of S alone.
+// whole tile's work instead of S alone. tile_mask stays as it is, not built from these: built
+// from them, NVRTC 12.9 gives the measured default kernel 234 registers instead of 232.
 struct MaskBytes {
     u32 v[8];
 };

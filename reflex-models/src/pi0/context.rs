@@ -32,6 +32,27 @@ pub struct SegmentKv {
     pub valid: Vec<bool>,
 }
 
+impl SegmentKv {
+    /// The segment's context form: every layer's keys rotated by RoPE's `cos` / `sin` rows at
+    /// its positions (`[T, hd/2]`), the values as they are.
+    ///
+    /// # Errors
+    /// Rows that do not match the keys' tokens or head dim.
+    pub fn rotated(&self, cos: &Tensor<2>, sin: &Tensor<2>) -> Result<Context> {
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| {
+                Ok(LayerKv {
+                    k: rope(l.k.clone(), cos, sin)?,
+                    v: l.v.clone(),
+                })
+            })
+            .collect::<Result<_>>()?;
+        Context::new(layers, self.valid.clone())
+    }
+}
+
 /// Keys (rotated) and values of every VLM layer over a token sequence, and which of those keys
 /// are valid: what a segment encode or a denoising step attends.
 #[derive(Debug, Clone)]

@@ -5,7 +5,7 @@ use burn::tensor::{DType, Int, TensorData};
 use reflex_kernels::{dynamic_attention, linear, rope};
 
 use super::context::{
-    Context, LayerKv, SegmentKv, SegmentPlan, check_segment, checked_plan, encode_checked_plan,
+    Context, SegmentKv, SegmentPlan, check_segment, checked_plan, encode_checked_plan,
     encode_layers,
 };
 use super::head::Suffix;
@@ -221,17 +221,7 @@ impl PiModel {
     pub fn rotate_segment(&self, seg: &SegmentKv) -> Result<Context> {
         self.check_positions(&seg.positions)?;
         let (cos, sin) = self.rope.cos_sin(&seg.positions, &self.device);
-        let layers = seg
-            .layers
-            .iter()
-            .map(|l| {
-                Ok(LayerKv {
-                    k: rope(l.k.clone(), &cos, &sin)?,
-                    v: l.v.clone(),
-                })
-            })
-            .collect::<Result<_>>()?;
-        Context::new(layers, seg.valid.clone())
+        seg.rotated(&cos, &sin)
     }
 
     fn check_context(&self, context: &Context) -> Result<()> {

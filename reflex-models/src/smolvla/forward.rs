@@ -11,7 +11,7 @@ use crate::pi0::context::{
     SegmentPlan, check_segment, checked_plan, encode_checked_plan, encode_layers,
 };
 use crate::pi0::forward::{check_finite, shape_err};
-use crate::pi0::{Context, Embedded, FrameInputs, LayerKv, PiHead, SegmentKv};
+use crate::pi0::{Context, Embedded, FrameInputs, PiHead, SegmentKv};
 
 /// What [`SmolVlaModel::encode_state_planned`] reads besides the state and the context: the
 /// state token's mask and RoPE rows at its position, and the state's zero padding. It depends on
@@ -256,17 +256,7 @@ impl SmolVlaModel {
     pub fn rotate_segment(&self, seg: &SegmentKv) -> Result<Context> {
         self.check_positions(&seg.positions)?;
         let (cos, sin) = self.rope.cos_sin(&seg.positions, &self.device);
-        let layers = seg
-            .layers
-            .iter()
-            .map(|l| {
-                Ok(LayerKv {
-                    k: rope(l.k.clone(), &cos, &sin)?,
-                    v: l.v.clone(),
-                })
-            })
-            .collect::<Result<_>>()?;
-        Context::new(layers, seg.valid.clone())
+        seg.rotated(&cos, &sin)
     }
 
     pub(crate) fn check_context(&self, context: &Context) -> Result<()> {
@@ -426,17 +416,7 @@ impl SmolVlaModel {
         let emb = self.embed_padded_state(state, plan.pad.as_ref())?;
         let seg = self.encode_segment_planned(emb, &plan.segment, Some(context))?;
         let (cos, sin) = plan.segment.cos_sin();
-        let layers = seg
-            .layers
-            .into_iter()
-            .map(|l| {
-                Ok(LayerKv {
-                    k: rope(l.k, cos, sin)?,
-                    v: l.v,
-                })
-            })
-            .collect::<Result<_>>()?;
-        Context::new(layers, seg.valid)
+        seg.rotated(cos, sin)
     }
 
     /// The state token as a one-token VLM segment over `context` (the frames it follows in the

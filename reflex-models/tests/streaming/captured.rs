@@ -6,6 +6,7 @@
 use std::sync::Arc;
 
 use burn::prelude::*;
+use reflex_models::SmolVlaModel;
 use reflex_models::streaming::{Strategy, StreamStep, StreamingPolicy};
 
 use crate::fixtures::*;
@@ -113,6 +114,21 @@ fn a_new_layout_or_strategy_records_again() {
     assert_eq!(p.stats().loop_replays, 3);
 }
 
+/// The tiny SmolVLA and two policies over it at window `n`: plain, and with the loop captured.
+fn smolvla_plain_and_captured(
+    n: usize,
+) -> (
+    Arc<SmolVlaModel>,
+    StreamingPolicy<SmolVlaModel>,
+    StreamingPolicy<SmolVlaModel>,
+) {
+    let model = load_smolvla(&Device::flex());
+    let cfg = config(model.as_ref(), n, 0);
+    let plain = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
+    let captured = StreamingPolicy::new(Arc::clone(&model), cfg.with_capture_loop(true)).unwrap();
+    (model, plain, captured)
+}
+
 /// SmolVLA's head rows run inside the recording, unchecked: its state is still checked every
 /// chunk, before any replay. A NaN or too long state is the same typed error at every chunk,
 /// recorded or not, and changes nothing (the next chunk replays and equals the plain policy's).
@@ -121,12 +137,8 @@ fn a_bad_state_is_a_typed_error_at_every_chunk_even_replayed() {
     use reflex_models::ModelError;
     use reflex_models::streaming::StreamError;
 
-    let device = Device::flex();
-    let model = load_smolvla(&device);
     let n = 2;
-    let cfg = config(model.as_ref(), n, 0);
-    let plain = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
-    let captured = StreamingPolicy::new(Arc::clone(&model), cfg.with_capture_loop(true)).unwrap();
+    let (model, plain, captured) = smolvla_plain_and_captured(n);
     let steps = steady_stream(model.as_ref(), 3 * n + 2, 13);
     for (i, s) in steps.iter().enumerate() {
         plain.observe(s.frame.clone()).unwrap();
@@ -203,12 +215,8 @@ fn head_rows_outside_the_loop_give_the_same_actions() {
 fn a_state_of_another_dtype_records_again() {
     use burn::tensor::DType;
 
-    let device = Device::flex();
-    let model = load_smolvla(&device);
     let n = 2;
-    let cfg = config(model.as_ref(), n, 0);
-    let plain = StreamingPolicy::new(Arc::clone(&model), cfg).unwrap();
-    let captured = StreamingPolicy::new(Arc::clone(&model), cfg.with_capture_loop(true)).unwrap();
+    let (model, plain, captured) = smolvla_plain_and_captured(n);
     let steps = steady_stream(model.as_ref(), 2 * n + 2, 19);
     for (i, s) in steps.iter().enumerate() {
         plain.observe(s.frame.clone()).unwrap();
