@@ -59,7 +59,10 @@
 #                     pi0_n1_kvpf / pi0_kvpf with the attention's K/V prefetched into L2
 #                     (pi0_n1_kvpf_lanes / pi0_kvpf_lanes: the same, named from before the
 #                     lanes default);
-#                     pi0_n1_mla / pi0_mla with the attention's mask loaded a tile ahead;
+#                     pi0_n1_mla / pi0_mla with the attention's mask loaded a tile ahead
+#                     (the default since 2026-12-22; pi0_n1_nomla / pi0_nomla without;
+#                     pi0_n1_mla_c4 / pi0_mla_c4: and the scores in four chains);
+#                     pi0_n1_kve / pi0_kve with the next tile's K/V copies issued before S;
 #                     smolvla_hout with SmolVLA's head rows outside the loop's graph)
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
@@ -371,9 +374,19 @@ run_spec() {
         # split's K and V (--attn-kv-prefetch on; off by default: 1.018x slower at N=10 on an
         # H100, 2026-12-22). The _lanes runs pass --attn-combine lanes too (the default since).
         # pi0_n1 / pi0 at N=10 with each tile's mask bytes loaded during the tile before
-        # (--attn-mask-lookahead on; off by default, not yet measured).
+        # (--attn-mask-lookahead on: the default since 2026-12-22's third session, 1.024x faster
+        # at N=10 and 1.014x at N=1 on an H100), and with them loaded at the tile's start (_nomla).
         pi0_n1_mla) spec_n1 --attn-mask-lookahead on ;;
         pi0_mla) spec_n10 --attn-mask-lookahead on ;;
+        pi0_n1_nomla) spec_n1 --attn-mask-lookahead off ;;
+        pi0_nomla) spec_n10 --attn-mask-lookahead off ;;
+        # Both small attention knobs at once: the mask a tile ahead and four score chains.
+        pi0_mla_c4) spec_n10 --attn-mask-lookahead on --attn-s-chains4 ;;
+        pi0_n1_mla_c4) spec_n1 --attn-mask-lookahead on --attn-s-chains4 ;;
+        # pi0_n1 / pi0 at N=10 with the double-buffered attention's next-tile copies issued
+        # before the tile's scores, not after them (--attn-kv-early on; off by default).
+        pi0_n1_kve) spec_n1 --attn-kv-early on ;;
+        pi0_kve) spec_n10 --attn-kv-early on ;;
         pi0_n1_kvpf) spec_n1 --attn-kv-prefetch on ;;
         pi0_kvpf) spec_n10 --attn-kv-prefetch on ;;
         pi0_n1_kvpf_lanes) spec_n1 --attn-kv-prefetch on --attn-combine lanes ;;

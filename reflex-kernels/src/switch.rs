@@ -16,7 +16,8 @@ static ATTN_PART16: AtomicBool = AtomicBool::new(true);
 static ATTN_CHAINS4: AtomicBool = AtomicBool::new(false);
 static ATTN_COMBINE_LANES: AtomicBool = AtomicBool::new(true);
 static ATTN_KV_PREFETCH: AtomicBool = AtomicBool::new(false);
-static ATTN_MASK_LOOKAHEAD: AtomicBool = AtomicBool::new(false);
+static ATTN_MASK_LOOKAHEAD: AtomicBool = AtomicBool::new(true);
+static ATTN_KV_EARLY: AtomicBool = AtomicBool::new(false);
 static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(true);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
@@ -155,9 +156,9 @@ pub fn attention_kv_prefetch() -> bool {
 }
 
 /// Whether the tensor-core attention loads each tile's mask bytes during the tile before
-/// (kept in registers), instead of at the tile's start, where only S hides their latency. Off
-/// by default: not yet measured on a GPU. The bits do not change. An A/B knob (`reflex bench
-/// --attn-mask-lookahead on`).
+/// (kept in registers), instead of at the tile's start, where only S hides their latency. On by
+/// default: Pi0's loop was 1.024× faster with it at N=10 and 1.014× at N=1 (H100, 2026-12-22).
+/// The bits do not change. An A/B knob (`reflex bench --attn-mask-lookahead off`).
 pub fn set_attention_mask_lookahead(enabled: bool) {
     ATTN_MASK_LOOKAHEAD.store(enabled, Ordering::Relaxed);
 }
@@ -165,6 +166,20 @@ pub fn set_attention_mask_lookahead(enabled: bool) {
 /// Whether the attention loads its mask a tile ahead (see [`set_attention_mask_lookahead`]).
 pub fn attention_mask_lookahead() -> bool {
     ATTN_MASK_LOOKAHEAD.load(Ordering::Relaxed)
+}
+
+/// Whether the double-buffered attention issues each next tile's K/V copies right after the
+/// tile's barrier, before S, so that they are in flight through the whole tile's work and not
+/// only its softmax and P·V. Off by default: not yet measured on a GPU. The bits do not change.
+/// An A/B knob (`reflex bench --attn-kv-early on`).
+pub fn set_attention_kv_early(enabled: bool) {
+    ATTN_KV_EARLY.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the attention issues its next tile's copies before S (see
+/// [`set_attention_kv_early`]).
+pub fn attention_kv_early() -> bool {
+    ATTN_KV_EARLY.load(Ordering::Relaxed)
 }
 
 /// Whether the tensor-core attention runs its double-buffered kernel (half of Q in registers, two

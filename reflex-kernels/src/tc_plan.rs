@@ -315,6 +315,9 @@ pub struct TcAttentionPlan {
     /// Each tile's mask bytes are loaded during the tile before
     /// ([`crate::set_attention_mask_lookahead`]).
     pub mask_lookahead: bool,
+    /// The double-buffered kernel issues each next tile's copies before S rather than after it
+    /// ([`crate::set_attention_kv_early`]); the single-buffered kernel ignores it.
+    pub kv_early: bool,
 }
 
 /// Most lanes the combine spreads one output's splits over.
@@ -374,6 +377,7 @@ impl TcAttentionPlan {
             combine_lanes: 1,
             kv_prefetch: false,
             mask_lookahead: false,
+            kv_early: false,
         })
     }
 
@@ -436,6 +440,12 @@ impl TcAttentionPlan {
             mask_lookahead,
             ..self
         }
+    }
+
+    /// The same plan with the double-buffered kernel's next-tile copies issued before S
+    /// (`true`) or after it. The same bits either way.
+    pub fn with_kv_early(self, kv_early: bool) -> Self {
+        Self { kv_early, ..self }
     }
 
     /// The same plan with its split partials in the operand type (`true`) or f32.
@@ -528,6 +538,7 @@ impl TcAttentionPlan {
             ("CLANES", self.combine_lanes),
             ("KVPF", self.kv_prefetch as usize),
             ("MASKLA", self.mask_lookahead as usize),
+            ("KVEARLY", self.kv_early as usize),
         ];
         for (k, v) in values {
             text += &format!("#define {k} {v}\n");
@@ -795,5 +806,12 @@ mod tests {
         assert!(text.contains("#define MASKLA 0\n"));
         let la = pi0_attention(611).with_mask_lookahead(true).defines();
         assert_eq!(la, text.replace("#define MASKLA 0\n", "#define MASKLA 1\n"));
+        // And the early copies.
+        assert!(text.contains("#define KVEARLY 0\n"));
+        let early = pi0_attention(611).with_kv_early(true).defines();
+        assert_eq!(
+            early,
+            text.replace("#define KVEARLY 0\n", "#define KVEARLY 1\n")
+        );
     }
 }

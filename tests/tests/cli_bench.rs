@@ -44,6 +44,8 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         "--attn-kv-prefetch".as_ref(),
         "on".as_ref(),
         "--attn-mask-lookahead".as_ref(),
+        "off".as_ref(),
+        "--attn-kv-early".as_ref(),
         "on".as_ref(),
         "--gemm-reduce".as_ref(),
         "cluster".as_ref(),
@@ -91,7 +93,8 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert_eq!(j["attn_s_chains4"], true);
     assert_eq!(j["attn_combine_lanes"], false);
     assert_eq!(j["attn_kv_prefetch"], true);
-    assert_eq!(j["attn_mask_lookahead"], true);
+    assert_eq!(j["attn_mask_lookahead"], false);
+    assert_eq!(j["attn_kv_early"], true);
     assert_eq!(j["head_in_loop"], false);
     // And the GEMM's (defaults: the reduce kernel, a separate GLU, 1 CTA per SM).
     assert_eq!(j["gemm_cluster_reduce"], true);

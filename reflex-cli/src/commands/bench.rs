@@ -105,9 +105,14 @@ pub struct BenchArgs {
     pub attn_kv_prefetch: Option<OnOff>,
     /// The tensor-core attention loads each tile's mask bytes during the tile before (`on`) or
     /// at the tile's start (`off`). Default: the library's
-    /// (`reflex_kernels::attention_mask_lookahead`, off). An A/B knob.
+    /// (`reflex_kernels::attention_mask_lookahead`, on). An A/B knob.
     #[arg(long, value_enum)]
     pub attn_mask_lookahead: Option<OnOff>,
+    /// The double-buffered attention issues each next tile's K/V copies before the tile's
+    /// scores (`on`) or after them (`off`). Default: the library's
+    /// (`reflex_kernels::attention_kv_early`, off). An A/B knob.
+    #[arg(long, value_enum)]
+    pub attn_kv_early: Option<OnOff>,
     /// The tensor-core GEMM's A/B knobs.
     #[command(flatten)]
     pub gemm_args: crate::kernel_args::GemmArgs,
@@ -313,6 +318,8 @@ pub struct BenchReport {
     pub attn_kv_prefetch: bool,
     /// Whether the attention loaded its mask a tile ahead (`--attn-mask-lookahead`).
     pub attn_mask_lookahead: bool,
+    /// Whether the attention issued its next tile's copies before the scores (`--attn-kv-early`).
+    pub attn_kv_early: bool,
     /// Whether the head rows of `D` were written inside the loop's work (`--head-outside-loop`
     /// off).
     pub head_in_loop: bool,
@@ -355,7 +362,7 @@ pub enum AttnCombine {
     Lanes,
 }
 
-/// `--attn-kv-prefetch`, `--attn-mask-lookahead`.
+/// `--attn-kv-prefetch`, `--attn-mask-lookahead`, `--attn-kv-early`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum OnOff {
     /// Switched on.
@@ -431,6 +438,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     }
     if let Some(p) = args.attn_mask_lookahead {
         reflex_kernels::set_attention_mask_lookahead(p == OnOff::On);
+    }
+    if let Some(p) = args.attn_kv_early {
+        reflex_kernels::set_attention_kv_early(p == OnOff::On);
     }
     args.gemm_args.apply();
     let (setup, model) = match &args.random {
@@ -637,6 +647,7 @@ fn go<M: StreamingModel + 'static>(
         attn_combine_lanes: reflex_kernels::attention_combine_lanes(),
         attn_kv_prefetch: reflex_kernels::attention_kv_prefetch(),
         attn_mask_lookahead: reflex_kernels::attention_mask_lookahead(),
+        attn_kv_early: reflex_kernels::attention_kv_early(),
         head_in_loop: !args.head_outside_loop,
         gemm_cluster_reduce: reflex_kernels::gemm_cluster_reduce(),
         gemm_glu: reflex_kernels::gemm_glu(),

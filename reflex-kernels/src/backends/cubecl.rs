@@ -894,6 +894,7 @@ fn attention(
                 .with_combine_lanes(crate::attention_combine_lanes())
                 .with_kv_prefetch(crate::attention_kv_prefetch())
                 .with_mask_lookahead(crate::attention_mask_lookahead())
+                .with_kv_early(crate::attention_kv_early())
         })
     {
         let out = empty_like(&q, vec![b, tq, h, hd], q.dtype);

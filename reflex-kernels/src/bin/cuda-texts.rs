@@ -103,16 +103,19 @@ fn main() {
                 plan.defines() + COMMON + ATTENTION,
             ));
         }
-        // With the K/V prefetch, and with the mask a tile ahead, on both kernels.
-        for (db, pf, v) in [
-            (false, true, "_p16pf"),
-            (true, true, "_dbp16pf"),
-            (false, false, "_p16mla"),
-            (true, false, "_dbp16mla"),
+        // With the K/V prefetch, and with the mask a tile ahead (the default), on both kernels;
+        // the default with the next tile's copies issued before S.
+        for (db, pf, early, v) in [
+            (false, true, false, "_p16pf"),
+            (true, true, false, "_dbp16pf"),
+            (false, false, false, "_p16mla"),
+            (true, false, false, "_dbp16mla"),
+            (true, false, true, "_dbp16mlaearly"),
         ] {
             let plan = pi0_attention(tk, true, false, db)
                 .with_kv_prefetch(pf)
-                .with_mask_lookahead(!pf);
+                .with_mask_lookahead(!pf)
+                .with_kv_early(early);
             cases.push((
                 format!("attention_{n}{v}"),
                 plan.defines() + COMMON + ATTENTION,

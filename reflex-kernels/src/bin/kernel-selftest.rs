@@ -856,8 +856,9 @@ impl Suite {
                 ),
             ];
             // K and V prefetched into L2 (`set_attention_kv_prefetch`): a hint; the mask loaded
-            // a tile ahead (`set_attention_mask_lookahead`): the same values. So the same bits as
-            // without either, on both kernels.
+            // a tile ahead (`set_attention_mask_lookahead`, on by default) and the next tile's
+            // copies issued before S (`set_attention_kv_early`): the same values. So the same
+            // bits with each as without, on both kernels.
             let prefetched = [
                 (
                     "double-buffered: K/V prefetch",
@@ -871,13 +872,18 @@ impl Suite {
                 ),
                 (
                     "double-buffered: mask lookahead",
-                    mask_lookahead(|| variant(true, false, true)),
-                    variant(true, false, true),
+                    mask_lookahead(true, || variant(true, false, true)),
+                    mask_lookahead(false, || variant(true, false, true)),
                 ),
                 (
                     "single-buffered: mask lookahead",
-                    mask_lookahead(|| variant(true, false, false)),
-                    variant(true, false, false),
+                    mask_lookahead(true, || variant(true, false, false)),
+                    mask_lookahead(false, || variant(true, false, false)),
+                ),
+                (
+                    "double-buffered: early K/V copies",
+                    kv_early(true, || variant(true, false, true)),
+                    kv_early(false, || variant(true, false, true)),
                 ),
             ];
             let qd: Vec<f32> = qv
@@ -1475,12 +1481,21 @@ fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T)
     y
 }
 
-/// Runs `f` with the attention's mask lookahead on, then restores the switch.
-fn mask_lookahead<T>(f: impl FnOnce() -> T) -> T {
+/// Runs `f` with the attention's mask lookahead on (`on`) or off, then restores the switch.
+fn mask_lookahead<T>(on: bool, f: impl FnOnce() -> T) -> T {
     let was = reflex_kernels::attention_mask_lookahead();
-    reflex_kernels::set_attention_mask_lookahead(true);
+    reflex_kernels::set_attention_mask_lookahead(on);
     let y = f();
     reflex_kernels::set_attention_mask_lookahead(was);
+    y
+}
+
+/// Runs `f` with the attention's early K/V copies on (`on`) or off, then restores the switch.
+fn kv_early<T>(on: bool, f: impl FnOnce() -> T) -> T {
+    let was = reflex_kernels::attention_kv_early();
+    reflex_kernels::set_attention_kv_early(on);
+    let y = f();
+    reflex_kernels::set_attention_kv_early(was);
     y
 }
 

@@ -17,14 +17,15 @@
 // operand type, half the bytes of f32), CHAINS4 (1: S in four mma chains, not two), CLANES (the
 // combine's lanes per output: 1, 2, 4 or 8), KVPF (1: each CTA first asks L2 for a share of its
 // split's K and V past the first tile), MASKLA (1: each tile's mask bytes are loaded during the
-// tile before). Head rows must be 16-byte aligned (the host checks).
+// tile before), KVEARLY (1: the double-buffered kernel issues tile t + 1's copies before S(t),
+// not after it). Head rows must be 16-byte aligned (the host checks).
 
 #if !defined(HD) || !defined(HDP) || !defined(G) || !defined(TQ) || !defined(TK) || \
     !defined(KVH) || !defined(BATCH) || !defined(QS0) || !defined(QS1) || !defined(QS2) || \
     !defined(KS0) || !defined(KS1) || !defined(KS2) || !defined(VS0) || !defined(VS1) || \
     !defined(VS2) || !defined(HAS_MASK) || !defined(MASK_T) || !defined(MASK_BS) || \
     !defined(PER) || !defined(SPLITS) || !defined(F16) || !defined(PART16) || !defined(CHAINS4) || \
-    !defined(CLANES) || !defined(KVPF) || !defined(MASKLA)
+    !defined(CLANES) || !defined(KVPF) || !defined(MASKLA) || !defined(KVEARLY)
 #error "attention_tc.cu: the host defines every parameter (tc_plan.rs)"
 #endif
 
@@ -395,6 +396,17 @@ extern "C" __global__ void __launch_bounds__(128)
 #define KREG (QH / 16)
 static_assert(BR * QH + 2 * 2 * KT * HDP <= 24 * 1024, "static shared memory (u16)");
 static_assert(BR * QH <= 2 * KT * HDP, "Q's first half stages in slot 0");
+// Tile (K, V) at kn into the slot `next`, when there is one, and its cp.async group (empty past
+// the split's end: the group count holds).
+__device__ __forceinline__ void issue_next(u16* next, const u16* __restrict__ k,
+                                           const u16* __restrict__ v, u32 b, u32 kh, u32 kn,
+                                           u32 kend, u32 tid) {
+    if (kn < kend) {
+        load_kv(next, k, KS0, KS1, KS2, b, kh, kn, kend, tid);
+        load_kv(next + KT * HDP, v, VS0, VS1, VS2, b, kh, kn, kend, tid);
+    }
+    asm volatile("cp.async.commit_group;\n" ::);
+}
 extern "C" __global__ void __launch_bounds__(128)
     reflex_attn_tc_db(const u16* __restrict__ q, const u16* __restrict__ k,
                       const u16* __restrict__ v, const MASK_T* __restrict__ mask,
@@ -452,6 +464,11 @@ extern "C" __global__ void __launch_bounds__(128)
         asm volatile("cp.async.wait_group 0;\n" ::);
         __syncthreads();
         const u16* sK = slots + cur * 2 * KT * HDP;
+#if KVEARLY
+        // The next tile's copies in flight through S too, not only the softmax and P·V: per tile
+        // the wait is then the copy's latency less the whole tile's work.
+        issue_next(slots + (cur ^ 1) * 2 * KT * HDP, k, v, b, kh, k0 + KT, kend, tid);
+#endif
 
         float s[2][4] = {{0.f, 0.f, 0.f, 0.f}, {0.f, 0.f, 0.f, 0.f}};
 #if CHAINS4
@@ -483,14 +500,18 @@ extern "C" __global__ void __launch_bounds__(128)
 #pragma unroll
             for (int e = 0; e < 4; ++e) s[j][e] += s2[j][e];
 #endif
+#if !KVEARLY
         // The next tile loads during this one's softmax and P·V. Issued here rather than right
-        // after the barrier: there, ptxas keeps the copies' addresses live across S and spills.
+        // after the barrier: there, ptxas kept the copies' addresses live across S and spilled
+        // (before MASKLA; with it, KVEARLY compiles without spills). Written out, not through
+        // issue_next: through it, the kernel without MASKLA takes 234 registers, not 232.
         if (k0 + KT < kend) {
             u16* next = slots + (cur ^ 1) * 2 * KT * HDP;
             load_kv(next, k, KS0, KS1, KS2, b, kh, k0 + KT, kend, tid);
             load_kv(next + KT * HDP, v, VS0, VS1, VS2, b, kh, k0 + KT, kend, tid);
         }
         asm volatile("cp.async.commit_group;\n" ::);
+#endif
         online_softmax(s, m, l, o, masked, k0, kend, t4, scale);
         accumulate_pv(o, s, sK + KT * HDP, lane);
         cur ^= 1;
