@@ -384,7 +384,8 @@ run_spec() {
         pi0_mla_c4) spec_n10 --attn-mask-lookahead on --attn-s-chains4 ;;
         pi0_n1_mla_c4) spec_n1 --attn-mask-lookahead on --attn-s-chains4 ;;
         # pi0_n1 / pi0 at N=10 with the double-buffered attention's next-tile copies issued
-        # before the tile's scores, not after them (--attn-kv-early on; off by default).
+        # before the tile's scores, not after them (--attn-kv-early on; off by default: 1.041x
+        # slower at N=10, 1.006x at N=1 on an H100, 2026-12-22).
         pi0_n1_kve) spec_n1 --attn-kv-early on ;;
         pi0_kve) spec_n10 --attn-kv-early on ;;
         pi0_n1_kvpf) spec_n1 --attn-kv-prefetch on ;;

@@ -170,8 +170,9 @@ pub fn attention_mask_lookahead() -> bool {
 
 /// Whether the double-buffered attention issues each next tile's K/V copies right after the
 /// tile's barrier, before S, so that they are in flight through the whole tile's work and not
-/// only its softmax and P·V. Off by default: not yet measured on a GPU. The bits do not change.
-/// An A/B knob (`reflex bench --attn-kv-early on`).
+/// only its softmax and P·V. Off by default: Pi0's loop was 1.041× slower with it at N=10 and
+/// 1.006× at N=1 (H100, 2026-12-22). The bits do not change. With the mask lookahead off as well
+/// it spills registers (NVRTC 12.9: 92 bytes). An A/B knob (`reflex bench --attn-kv-early on`).
 pub fn set_attention_kv_early(enabled: bool) {
     ATTN_KV_EARLY.store(enabled, Ordering::Relaxed);
 }

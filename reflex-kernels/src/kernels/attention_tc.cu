@@ -122,7 +122,7 @@ __device__ __forceinline__ u32 tile_mask(const MASK_T* __restrict__ mask, u32 b,
 // tile_mask in two halves, for a load one tile ahead: the raw bytes (0 past ROWS or kend), kept
 // in registers through the tile before, then their bits. The loads' latency then hides behind a
 // whole tile's work instead of S alone. tile_mask stays as it is, not built from these: built
-// from them, NVRTC 12.9 gives the measured default kernel 234 registers instead of 232.
+// from them, NVRTC 12.9 gives the kernel without MASKLA 234 registers instead of 232.
 struct MaskBytes {
     u32 v[8];
 };
@@ -388,7 +388,7 @@ extern "C" __global__ void __launch_bounds__(128)
 // the shared memory for two (K, V) slots. Tile t + 1 loads while tile t's softmax and P·V run,
 // with one barrier per tile instead of four, and half of Q's per-tile shared-memory reads gone.
 // Q's first half is staged once through slot 0. Same grid, same partials, same arithmetic per
-// tile as reflex_attn_tc (232 registers from NVRTC 12.9 at Pi0's shapes, no spills).
+// tile as reflex_attn_tc (NVRTC 12.9 at Pi0's shapes: 232 registers, 237 with MASKLA, no spills).
 // Only for padded head dims of 128 and up (the host checks): Q's halves need rows of at least 64
 // elements (8 swizzled chunks).
 #if HDP >= 128
@@ -501,9 +501,9 @@ extern "C" __global__ void __launch_bounds__(128)
             for (int e = 0; e < 4; ++e) s[j][e] += s2[j][e];
 #endif
 #if !KVEARLY
-        // The next tile loads during this one's softmax and P·V. Issued here rather than right
-        // after the barrier: there, ptxas kept the copies' addresses live across S and spilled
-        // (before MASKLA; with it, KVEARLY compiles without spills). Written out, not through
+        // The next tile loads during this one's softmax and P·V. Issued right after the barrier
+        // (KVEARLY), ptxas keeps the copies' addresses live across S: without MASKLA it spills,
+        // with it 234 registers (and 1.041x slower at N=10). Written out, not through
         // issue_next: through it, the kernel without MASKLA takes 234 registers, not 232.
         if (k0 + KT < kend) {
             u16* next = slots + (cur ^ 1) * 2 * KT * HDP;
