@@ -15,6 +15,9 @@
 #            N=1 and N=10 -> profile_<run>.csv, kernel_profile.py -> profile_<run>.md. Not in the
 #            default stages: on an H200 (2026-12-13) ncu failed at the range's first kernel
 #            (bench/gpu/RESULTS.md §0)
+#   ncuattn  ncu's stall, memory, occupancy and throughput sections for NCU_KERNEL (the loop's
+#            attention) in one profiled chunk of each NCU_RUNS run -> ncu_<run>.txt. Not in the
+#            default stages; not yet run (ncu failed on an H200 in the profile stage, §0)
 #   trace    the same runs with ktrace.so (CUPTI, bench/gpu/ktrace.c) injected: the extra chunk's
 #            kernels on their real timeline, so GEMM / attention / norms / idle gaps ->
 #            trace_<run>.md (trace_profile.py) and trace_<run>.csv.gz. Not in the default stages
@@ -69,6 +72,9 @@
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
 #   LEROBOT_COMPILE_S=240   the compile stage's limit; it runs only if this many seconds (+30) are
 #                           left of the budget; 0 turns it off
+#   NCU_RUNS="pi0 pi0_n1" NCU_KERNEL=reflex_attn_tc_db NCU_SKIP=44 NCU_COUNT=2   the ncuattn stage
+#                     (skip 44: the frame encode's 27 SigLIP and 17 prefix attention launches,
+#                     per the trace of 2026-12-22, come before the loop's)
 #   PROFILE_RUNS="pi0_n1 pi0"  T_PROFILE=240   the profile and trace stages (runs as in REFLEX_RUNS,
 #                     short; also pi0_sb pi0_n1_sb pi0_n1_pf pi0_pf)
 #   T_SELFTEST_FULL=180   reflex selftest of full-size PI0 (the selftest stage)
@@ -123,6 +129,10 @@ LEROBOT_COMPILE_S=${LEROBOT_COMPILE_S:-240}
 T_SELFTEST=${T_SELFTEST:-120}
 SELFTEST_ARGS=${SELFTEST_ARGS:-}
 PROFILE_RUNS=${PROFILE_RUNS:-"pi0_n1 pi0"}
+NCU_RUNS=${NCU_RUNS:-"pi0 pi0_n1"}
+NCU_KERNEL=${NCU_KERNEL:-reflex_attn_tc_db}
+NCU_SKIP=${NCU_SKIP:-44}
+NCU_COUNT=${NCU_COUNT:-2}
 T_PROFILE=${T_PROFILE:-240}
 T_KSELFTEST=${T_KSELFTEST:-240}
 T_SELFTEST_FULL=${T_SELFTEST_FULL:-180}
@@ -503,6 +513,31 @@ stage_profile() {
     stash
 }
 
+# ncu's sections for one kernel of the profiled chunk (NCU_KERNEL, a regex on its name; by default
+# the loop's attention): where its warps stall (WarpStateStats, SchedulerStats), what its memory
+# does (MemoryWorkloadAnalysis: L2 hit rate, bytes per level), throughput and occupancy, over
+# NCU_COUNT launches after NCU_SKIP. Text, as ncu prints it -> ncu_<run>.txt. ncu serialises and
+# replays each profiled kernel, so the numbers are per kernel, not the loop's timeline.
+stage_ncuattn() {
+    local r t args ncu
+    ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu /usr/local/cuda*/bin/ncu 2>/dev/null | head -1)
+    for r in $NCU_RUNS; do
+        if [ -z "$ncu" ] || [ ! -x "$BIN/reflex" ]; then skip "ncu_$r" "no ncu or no $BIN/reflex"; continue; fi
+        args=$(short_run_args "$r") || { skip "ncu_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue; }
+        t=$(allot "$T_PROFILE")
+        if [ "$t" = 0 ]; then skip "ncu_$r" budget; continue; fi
+        # shellcheck disable=SC2086 # args are lists of flags
+        step "ncu_$r" "$t" "$ncu" --clock-control none --profile-from-start off \
+            --kernel-name "regex:$NCU_KERNEL" --launch-skip "$NCU_SKIP" --launch-count "$NCU_COUNT" \
+            --section SpeedOfLight --section MemoryWorkloadAnalysis --section Occupancy \
+            --section SchedulerStats --section WarpStateStats --section LaunchStats \
+            --log-file "$OUT/ncu_$r.txt" \
+            "$BIN/reflex" bench $args --device cuda --text-tokens 48 --chunks 1 --sweep-chunks 1 \
+            --chunk-sizes 50 --sim-seconds 1 --profile-chunk --json "$OUT/ncu_$r.json"
+    done
+    stash
+}
+
 # ktrace.so (bench/gpu/ktrace.c, CUPTI) injected into the same short runs as the profile stage: the
 # extra chunk's kernels, copies and idle time on its real timeline (graph replays included);
 # trace_profile.py -> trace_<run>.md. Built here from the CUDA toolkit's and CUPTI's headers;
@@ -612,8 +647,8 @@ gpu_info
 [ -x "$BIN/reflex" ] && ldd "$BIN/reflex" > "$OUT/ldd_reflex.txt" 2>&1
 for s in $stages; do
     case $s in
-        kernels|selftest|reflex|ab|profile|trace|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
-        *) log "unknown stage '$s' (kernels selftest reflex ab profile trace lerobot compile table)" ;;
+        kernels|selftest|reflex|ab|profile|ncuattn|trace|lerobot|compile|table) log "== stage $s ($(left)s of the budget left)"; "stage_$s" ;;
+        *) log "unknown stage '$s' (kernels selftest reflex ab profile ncuattn trace lerobot compile table)" ;;
     esac
 done
 stash
