@@ -496,21 +496,33 @@ short_run_args() {
 # one at a time (gpu__time_duration only: one pass, no replay). The measured chunk before it runs
 # with ncu attached but not profiling; kernel_profile.py takes the gaps from its timings (profile_<run>.json).
 stage_profile() {
-    local r t args ncu
-    ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu /usr/local/cuda*/bin/ncu 2>/dev/null | head -1)
+    local r
+    ncu_chunks profile csv "$PROFILE_RUNS" --metrics gpu__time_duration.sum --csv --print-units base
     for r in $PROFILE_RUNS; do
-        if [ -z "$ncu" ] || [ ! -x "$BIN/reflex" ]; then skip "profile_$r" "no ncu or no $BIN/reflex"; continue; fi
-        args=$(short_run_args "$r") || { skip "profile_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue; }
-        t=$(allot "$T_PROFILE")
-        if [ "$t" = 0 ]; then skip "profile_$r" budget; continue; fi
-        # shellcheck disable=SC2086 # args are lists of flags
-        step "profile_$r" "$t" "$ncu" --clock-control none --profile-from-start off \
-            --metrics gpu__time_duration.sum --csv --print-units base --log-file "$OUT/profile_$r.csv" \
-            "$BIN/reflex" bench $args --device cuda --text-tokens 48 --chunks 1 --sweep-chunks 1 \
-            --chunk-sizes 50 --sim-seconds 1 --profile-chunk --json "$OUT/profile_$r.json"
+        [ -s "$OUT/profile_$r.csv" ] || continue
         python3 bench/gpu/kernel_profile.py "$OUT/profile_$r.csv" "$OUT/profile_$r.json" > "$OUT/profile_$r.md" 2> "$OUT/profile_$r.py.err"
     done
     stash
+}
+
+# ncu_chunks NAME EXT RUNS NCU_FLAGS...: ncu (the range closed until the bench's extra chunk) with
+# NCU_FLAGS over one profiled chunk of each run in RUNS (short_run_args), as step NAME_<run>; ncu's
+# output in $OUT/NAME_<run>.EXT, the bench's report in $OUT/NAME_<run>.json.
+ncu_chunks() {
+    local name=$1 ext=$2 runs=$3 r t args ncu
+    shift 3
+    ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu /usr/local/cuda*/bin/ncu 2>/dev/null | head -1)
+    for r in $runs; do
+        if [ -z "$ncu" ] || [ ! -x "$BIN/reflex" ]; then skip "${name}_$r" "no ncu or no $BIN/reflex"; continue; fi
+        args=$(short_run_args "$r") || { skip "${name}_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue; }
+        t=$(allot "$T_PROFILE")
+        if [ "$t" = 0 ]; then skip "${name}_$r" budget; continue; fi
+        # shellcheck disable=SC2086 # args are lists of flags
+        step "${name}_$r" "$t" "$ncu" --clock-control none --profile-from-start off "$@" \
+            --log-file "$OUT/${name}_$r.$ext" \
+            "$BIN/reflex" bench $args --device cuda --text-tokens 48 --chunks 1 --sweep-chunks 1 \
+            --chunk-sizes 50 --sim-seconds 1 --profile-chunk --json "$OUT/${name}_$r.json"
+    done
 }
 
 # ncu's sections for one kernel of the profiled chunk (NCU_KERNEL, a regex on its name; by default
@@ -519,22 +531,9 @@ stage_profile() {
 # NCU_COUNT launches after NCU_SKIP. Text, as ncu prints it -> ncu_<run>.txt. ncu serialises and
 # replays each profiled kernel, so the numbers are per kernel, not the loop's timeline.
 stage_ncuattn() {
-    local r t args ncu
-    ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu /usr/local/cuda*/bin/ncu 2>/dev/null | head -1)
-    for r in $NCU_RUNS; do
-        if [ -z "$ncu" ] || [ ! -x "$BIN/reflex" ]; then skip "ncu_$r" "no ncu or no $BIN/reflex"; continue; fi
-        args=$(short_run_args "$r") || { skip "ncu_$r" "unknown run (pi0 pi0_n1 pi05 smolvla)"; continue; }
-        t=$(allot "$T_PROFILE")
-        if [ "$t" = 0 ]; then skip "ncu_$r" budget; continue; fi
-        # shellcheck disable=SC2086 # args are lists of flags
-        step "ncu_$r" "$t" "$ncu" --clock-control none --profile-from-start off \
-            --kernel-name "regex:$NCU_KERNEL" --launch-skip "$NCU_SKIP" --launch-count "$NCU_COUNT" \
-            --section SpeedOfLight --section MemoryWorkloadAnalysis --section Occupancy \
-            --section SchedulerStats --section WarpStateStats --section LaunchStats \
-            --log-file "$OUT/ncu_$r.txt" \
-            "$BIN/reflex" bench $args --device cuda --text-tokens 48 --chunks 1 --sweep-chunks 1 \
-            --chunk-sizes 50 --sim-seconds 1 --profile-chunk --json "$OUT/ncu_$r.json"
-    done
+    ncu_chunks ncu txt "$NCU_RUNS" --kernel-name "regex:$NCU_KERNEL" --launch-skip "$NCU_SKIP" \
+        --launch-count "$NCU_COUNT" --section SpeedOfLight --section MemoryWorkloadAnalysis \
+        --section Occupancy --section SchedulerStats --section WarpStateStats --section LaunchStats
     stash
 }
 

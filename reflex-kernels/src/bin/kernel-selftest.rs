@@ -832,6 +832,19 @@ impl Suite {
                 })
                 .unwrap()
             };
+            // Each switch on, then off, with the others at their defaults: `(on, off)`.
+            let on_off = |get: fn() -> bool, set: fn(bool), db: bool| {
+                (
+                    with_switch(get, set, true, || variant(true, false, db)),
+                    with_switch(get, set, false, || variant(true, false, db)),
+                )
+            };
+            use reflex_kernels as rk;
+            let (lanes, one_lane) = on_off(
+                rk::attention_combine_lanes,
+                rk::set_attention_combine_lanes,
+                true,
+            );
             let variants = [
                 (
                     "single-buffered, f32 partials",
@@ -846,14 +859,8 @@ impl Suite {
                     variant(false, true, false),
                 ),
                 ("double-buffered, f32 partials", variant(false, false, true)),
-                (
-                    "combine over lanes",
-                    combine_lanes(true, || variant(true, false, true)),
-                ),
-                (
-                    "combine, one lane",
-                    combine_lanes(false, || variant(true, false, true)),
-                ),
+                ("combine over lanes", lanes),
+                ("combine, one lane", one_lane),
             ];
             // K and V prefetched into L2 (`set_attention_kv_prefetch`): a hint; the mask loaded
             // a tile ahead (`set_attention_mask_lookahead`, on by default) and the next tile's
@@ -862,28 +869,39 @@ impl Suite {
             let prefetched = [
                 (
                     "double-buffered: K/V prefetch",
-                    kv_prefetch(|| variant(true, false, true)),
-                    variant(true, false, true),
+                    on_off(
+                        rk::attention_kv_prefetch,
+                        rk::set_attention_kv_prefetch,
+                        true,
+                    ),
                 ),
                 (
                     "single-buffered: K/V prefetch",
-                    kv_prefetch(|| variant(true, false, false)),
-                    variant(true, false, false),
+                    on_off(
+                        rk::attention_kv_prefetch,
+                        rk::set_attention_kv_prefetch,
+                        false,
+                    ),
                 ),
                 (
                     "double-buffered: mask lookahead",
-                    mask_lookahead(true, || variant(true, false, true)),
-                    mask_lookahead(false, || variant(true, false, true)),
+                    on_off(
+                        rk::attention_mask_lookahead,
+                        rk::set_attention_mask_lookahead,
+                        true,
+                    ),
                 ),
                 (
                     "single-buffered: mask lookahead",
-                    mask_lookahead(true, || variant(true, false, false)),
-                    mask_lookahead(false, || variant(true, false, false)),
+                    on_off(
+                        rk::attention_mask_lookahead,
+                        rk::set_attention_mask_lookahead,
+                        false,
+                    ),
                 ),
                 (
                     "double-buffered: early K/V copies",
-                    kv_early(true, || variant(true, false, true)),
-                    kv_early(false, || variant(true, false, true)),
+                    on_off(rk::attention_kv_early, rk::set_attention_kv_early, true),
                 ),
             ];
             let qd: Vec<f32> = qv
@@ -934,7 +952,7 @@ impl Suite {
                     true,
                 );
             }
-            for (label, got, plain) in &prefetched {
+            for (label, (got, plain)) in &prefetched {
                 self.record_tol(
                     "dynamic_attention",
                     format!("{tk} keys, {label} bits"),
@@ -1481,39 +1499,12 @@ fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T)
     y
 }
 
-/// Runs `f` with the attention's mask lookahead on (`on`) or off, then restores the switch.
-fn mask_lookahead<T>(on: bool, f: impl FnOnce() -> T) -> T {
-    let was = reflex_kernels::attention_mask_lookahead();
-    reflex_kernels::set_attention_mask_lookahead(on);
+/// Runs `f` with one of the kernels' on/off switches (`get`, `set`) at `on`, then restores it.
+fn with_switch<T>(get: fn() -> bool, set: fn(bool), on: bool, f: impl FnOnce() -> T) -> T {
+    let was = get();
+    set(on);
     let y = f();
-    reflex_kernels::set_attention_mask_lookahead(was);
-    y
-}
-
-/// Runs `f` with the attention's early K/V copies on (`on`) or off, then restores the switch.
-fn kv_early<T>(on: bool, f: impl FnOnce() -> T) -> T {
-    let was = reflex_kernels::attention_kv_early();
-    reflex_kernels::set_attention_kv_early(on);
-    let y = f();
-    reflex_kernels::set_attention_kv_early(was);
-    y
-}
-
-/// Runs `f` with the attention's K/V prefetch on, then restores the switch.
-fn kv_prefetch<T>(f: impl FnOnce() -> T) -> T {
-    let was = reflex_kernels::attention_kv_prefetch();
-    reflex_kernels::set_attention_kv_prefetch(true);
-    let y = f();
-    reflex_kernels::set_attention_kv_prefetch(was);
-    y
-}
-
-/// Runs `f` with the attention combine over lanes on (`lanes`) or off, then restores the switch.
-fn combine_lanes<T>(lanes: bool, f: impl FnOnce() -> T) -> T {
-    let was = reflex_kernels::attention_combine_lanes();
-    reflex_kernels::set_attention_combine_lanes(lanes);
-    let y = f();
-    reflex_kernels::set_attention_combine_lanes(was);
+    set(was);
     y
 }
 
