@@ -1,7 +1,8 @@
 //! The tensor-core GEMM's A/B flags, shared by `reflex bench` and `reflex selftest`: each sets
 //! its `reflex_kernels` switch only when given, so the library's default stands otherwise.
 
-/// `--gemm-reduce`, `--gemm-glu`, `--gemm-ctas-per-sm`, `--l2-prefetch`.
+/// `--gemm-reduce`, `--gemm-glu`, `--gemm-ctas-per-sm`, `--l2-prefetch`, `--fused-mlp`,
+/// `--mlp-ctas-per-sm`, `--mlp-prefetch`.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct GemmArgs {
     /// How the tensor-core GEMM sums its K splits (the expert's few rows split K): `kernel`, a
@@ -26,6 +27,21 @@ pub struct GemmArgs {
     /// An A/B knob; results do not depend on it.
     #[arg(long, value_enum)]
     pub l2_prefetch: Option<L2PrefetchArg>,
+    /// The expert's gated MLP (gate/up, GLU, down and its split sum) in one launch where it fits
+    /// (`on`: at most 64 rows, packed weights, bf16/f16 on CUDA; the tensor-core GEMM's bits,
+    /// not cuBLASLt's) or as separate projections (`off`). Default: the library's
+    /// (`reflex_kernels::fused_mlp`, off). An A/B knob.
+    #[arg(long, value_enum)]
+    pub fused_mlp: Option<crate::commands::bench::OnOff>,
+    /// The fused MLP's CTAs per multiprocessor (default 2): how many of its work units run at
+    /// once. The same bits at any count. An A/B knob.
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=8))]
+    pub mlp_ctas_per_sm: Option<u16>,
+    /// How each fused-MLP unit first asks L2 for its weights: `off` (the default), `bulk`
+    /// (Hopper's bulk prefetch, one request per weight row) or `lines` (`prefetch.global.L2`,
+    /// one per 32-byte sector). The same bits in every mode. An A/B knob.
+    #[arg(long, value_enum)]
+    pub mlp_prefetch: Option<MlpPrefetchArg>,
 }
 
 /// `--l2-prefetch`.
@@ -48,6 +64,27 @@ impl From<L2PrefetchArg> for reflex_kernels::L2Prefetch {
             L2PrefetchArg::Attention => Self::Attention,
             L2PrefetchArg::Layer => Self::Layer,
             L2PrefetchArg::LayerKv => Self::LayerKv,
+        }
+    }
+}
+
+/// `--mlp-prefetch`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MlpPrefetchArg {
+    /// No request.
+    Off,
+    /// One bulk prefetch per weight row.
+    Bulk,
+    /// One `prefetch.global.L2` per 32-byte sector.
+    Lines,
+}
+
+impl From<MlpPrefetchArg> for reflex_kernels::mlp_plan::MlpPrefetch {
+    fn from(a: MlpPrefetchArg) -> Self {
+        match a {
+            MlpPrefetchArg::Off => Self::Off,
+            MlpPrefetchArg::Bulk => Self::Bulk,
+            MlpPrefetchArg::Lines => Self::Lines,
         }
     }
 }
@@ -84,6 +121,16 @@ impl GemmArgs {
         }
         if let Some(p) = self.l2_prefetch {
             reflex_kernels::set_l2_prefetch(p.into());
+        }
+        use crate::commands::bench::OnOff;
+        if let Some(p) = self.fused_mlp {
+            reflex_kernels::set_fused_mlp(p == OnOff::On);
+        }
+        if let Some(n) = self.mlp_ctas_per_sm {
+            reflex_kernels::set_mlp_ctas_per_sm(n.into());
+        }
+        if let Some(p) = self.mlp_prefetch {
+            reflex_kernels::set_mlp_prefetch(p.into());
         }
     }
 }

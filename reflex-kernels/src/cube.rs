@@ -308,6 +308,36 @@ pub(crate) fn linear_glu(x: Tensor<2>, w: Tensor<2>, act: GluActivation) -> Tens
     ))
 }
 
+/// The fused MLP's plan for `m` rows of width `d`, hidden `f` (contiguous operands) on `device`
+/// ([`crate::switch::mlp_plan`]); `None` off cubecl or where the kernel cannot take it.
+pub(crate) fn mlp_plan(
+    device: &Device,
+    [m, d, f]: [usize; 3],
+    act: GluActivation,
+) -> Option<crate::mlp_plan::TcMlpPlan> {
+    let sms = match device.as_dispatch() {
+        DispatchDevice::Cube(dev) => crate::kernels::precompiled::sms(&dev.client()),
+        #[allow(unreachable_patterns)]
+        _ => return None,
+    };
+    crate::switch::mlp_plan([m, d, f], d, false, act, sms)
+}
+
+/// [`crate::gemm::mlp_glu`]'s kernel: `x` `[M, D]`, `wgu` `[D, 2·F]`, `wd` `[F, D]` → `[M, D]`.
+pub(crate) fn mlp_glu(
+    x: Tensor<2>,
+    wgu: Tensor<2>,
+    wd: Tensor<2>,
+    act: GluActivation,
+) -> Tensor<2> {
+    Tensor::from_dispatch(<Dispatch as FusedOps>::mlp_glu(
+        x.into_dispatch(),
+        wgu.into_dispatch(),
+        wd.into_dispatch(),
+        act,
+    ))
+}
+
 /// Whether the attention kernel handles `q`'s head dim on its device.
 pub(crate) fn attention_supported(q: &Tensor<4>) -> bool {
     crate::kernels::attention::supported(q.dims()[3], plane_of(&q.device()))

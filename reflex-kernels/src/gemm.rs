@@ -168,6 +168,48 @@ pub fn linear_glu<const R: usize>(
     None
 }
 
+/// `down(act(gate)·up)` of a packed `[gate | up]` projection `gate_up` (`[K, 2·H]`) and `down`
+/// (`[H, K]`), no biases, in one launch (`kernels/mlp_tc.cu`), where that runs: CUDA with
+/// [`crate::set_fused_mlp`] and the tensor cores on, bf16/f16, at most one skinny tile of rows
+/// (the expert's 50-51 action tokens), and GEMM plans that chain
+/// ([`crate::mlp_plan::TcMlpPlan::new`]). The result is bitwise the tensor-core GEMM's unfused
+/// path ([`linear_glu`] with [`crate::set_gemm_glu`] on, then the down projection on the
+/// tensor-core GEMM), not cuBLASLt's. `None` elsewhere: the caller runs the unfused path.
+///
+/// # Shapes
+/// - `x`: `[..., K]` → `[..., K]`
+pub fn mlp_glu<const R: usize>(
+    gate_up: &Linear,
+    down: &Linear,
+    x: &Tensor<R>,
+    act: crate::GluActivation,
+) -> Option<Tensor<R>> {
+    #[cfg(feature = "cuda")]
+    {
+        let (wgu, wd) = (gate_up.weight.val(), down.weight.val());
+        let dims = x.dims();
+        let k = dims[R - 1];
+        let rows = dims[..R - 1].iter().product::<usize>();
+        let [_, n2] = wgu.dims();
+        if crate::switch::fused_mlp()
+            && gate_up.bias.is_none()
+            && down.bias.is_none()
+            && crate::switch::tensor_cores_enabled()
+            && crate::switch::use_kernel(x)
+            && tensor_core_fits(x, &wgu, None)
+            && wd.dims() == [n2 / 2, k]
+            && wd.dtype() == x.dtype()
+            && wd.device() == x.device()
+            && crate::cube::mlp_plan(&x.device(), [rows, k, n2 / 2], act).is_some()
+        {
+            let y = crate::cube::mlp_glu(x.clone().reshape([rows, k]), wgu, wd, act);
+            return Some(y.reshape(dims));
+        }
+    }
+    let _ = (gate_up, down, x, act);
+    None
+}
+
 /// `w` stored row-major: on a kernel device with fused kernels on, a contiguous copy when `w` is
 /// a view, once, where later kernels would otherwise read the view strided or copy it on every
 /// call (the loader's transposed checkpoint matrices; SigLIP's transposed patch grid, which
@@ -232,6 +274,21 @@ mod tests {
                 .with_glu(crate::GluActivation::GeluTanh)
                 .is_some()
         );
+    }
+
+    #[test]
+    fn the_fused_mlp_declines_off_cuda() {
+        // Switched on, a CPU MLP of the expert's rows still takes the caller's unfused path.
+        use burn::nn::LinearConfig;
+        let was = crate::fused_mlp();
+        crate::set_fused_mlp(true);
+        for device in devices() {
+            let gate_up = LinearConfig::new(16, 32).with_bias(false).init(&device);
+            let down = LinearConfig::new(16, 16).with_bias(false).init(&device);
+            let x = Tensor::<2>::zeros([5, 16], &device);
+            assert!(mlp_glu(&gate_up, &down, &x, crate::GluActivation::GeluTanh).is_none());
+        }
+        crate::set_fused_mlp(was);
     }
 
     #[test]

@@ -90,6 +90,7 @@ mod gemm;
 mod glu;
 mod layer_norm;
 mod merge;
+pub mod mlp_plan;
 mod norm;
 pub mod oracle;
 mod packed;
@@ -117,7 +118,8 @@ pub use attention::{attention_mask, dynamic_attention};
 pub use cublas::{CublasReason, CublasStatus, cublaslt_status};
 pub use error::KernelError;
 pub use gemm::{
-    CUBLASLT_MIN_ROWS, GLU_EPILOGUE_MAX_ROWS, GemmStrategy, linear, linear_glu, matmul, row_major,
+    CUBLASLT_MIN_ROWS, GLU_EPILOGUE_MAX_ROWS, GemmStrategy, linear, linear_glu, matmul, mlp_glu,
+    row_major,
 };
 pub use glu::{GluActivation, geglu_tanh, glu, swiglu};
 pub use layer_norm::{layer_norm, layer_norm_module};
@@ -137,11 +139,12 @@ pub use rope::rope;
 pub use switch::{
     attention_combine_lanes, attention_ctas_per_sm, attention_double_buffer, attention_kv_early,
     attention_kv_prefetch, attention_mask_lookahead, attention_min_keys, attention_partials_16bit,
-    attention_s_chains4, cublaslt_enabled, cublaslt_min_rows, fused_enabled, gemm_cluster_reduce,
-    gemm_ctas_per_sm, gemm_glu, is_kernel_device, poison_outputs, set_attention_combine_lanes,
-    set_attention_ctas_per_sm, set_attention_double_buffer, set_attention_kv_early,
-    set_attention_kv_prefetch, set_attention_mask_lookahead, set_attention_min_keys,
-    set_attention_partials_16bit, set_attention_s_chains4, set_cublaslt, set_cublaslt_min_rows,
-    set_fused, set_gemm_cluster_reduce, set_gemm_ctas_per_sm, set_gemm_glu, set_tensor_cores,
-    tensor_cores_enabled,
+    attention_s_chains4, cublaslt_enabled, cublaslt_min_rows, fused_enabled, fused_mlp,
+    gemm_cluster_reduce, gemm_ctas_per_sm, gemm_glu, is_kernel_device, mlp_ctas_per_sm,
+    mlp_prefetch, poison_outputs, set_attention_combine_lanes, set_attention_ctas_per_sm,
+    set_attention_double_buffer, set_attention_kv_early, set_attention_kv_prefetch,
+    set_attention_mask_lookahead, set_attention_min_keys, set_attention_partials_16bit,
+    set_attention_s_chains4, set_cublaslt, set_cublaslt_min_rows, set_fused, set_fused_mlp,
+    set_gemm_cluster_reduce, set_gemm_ctas_per_sm, set_gemm_glu, set_mlp_ctas_per_sm,
+    set_mlp_prefetch, set_tensor_cores, tensor_cores_enabled,
 };

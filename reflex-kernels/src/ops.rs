@@ -173,6 +173,17 @@ pub trait FusedOps: Backend {
         act: GluActivation,
     ) -> FloatTensor<Self>;
 
+    /// The gated MLP `(act(x·gate)·(x·up))·down` in one launch: `x` `[M, D]`, `wgu` the packed
+    /// `[gate | up]` `[D, 2·F]`, `wd` `[F, D]`, all bf16 or all f16 → `[M, D]`, bitwise the
+    /// tensor-core GEMM's unfused path. The caller checks that the plan takes it
+    /// (`TcMlpPlan::new`).
+    fn mlp_glu(
+        x: FloatTensor<Self>,
+        wgu: FloatTensor<Self>,
+        wd: FloatTensor<Self>,
+        act: GluActivation,
+    ) -> FloatTensor<Self>;
+
     /// Warms L2 with the first `used` of `a`, `b`, `c`, `d` (contiguous 16-bit weights a later
     /// kernel reads) and returns `a`; a hint that changes no value.
     fn prefetch_l2(

@@ -23,6 +23,9 @@ static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KE
 static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
 static GEMM_GLU: AtomicBool = AtomicBool::new(false);
 static GEMM_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(1);
+static FUSED_MLP: AtomicBool = AtomicBool::new(false);
+static MLP_PREFETCH: AtomicUsize = AtomicUsize::new(0);
+static MLP_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::mlp_plan::MLP_CTAS_PER_SM);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
 /// runs its [`reference`](crate::reference) on every device: an A/B switch for model-level
@@ -255,6 +258,67 @@ pub(crate) fn gemm_plan(
 ) -> Option<crate::tc_plan::TcGemmPlan> {
     crate::tc_plan::TcGemmPlan::new(mnk, lda, ldb, has_bias, f16, sms * gemm_ctas_per_sm())
         .map(|p| p.with_cluster(gemm_cluster_reduce()))
+}
+
+/// Turns the fused gated MLP on or off (off by default until measured): with it on, an MLP of
+/// at most one skinny tile of rows (the expert's 50-51 action tokens) whose two GEMM plans chain
+/// ([`TcMlpPlan::new`](crate::mlp_plan::TcMlpPlan::new)) runs gate/up, the GLU, the down GEMM
+/// and its split sum in one launch (`kernels/mlp_tc.cu`), bitwise the tensor-core GEMM's
+/// unfused path. An A/B switch (`reflex bench --fused-mlp`).
+pub fn set_fused_mlp(enabled: bool) {
+    FUSED_MLP.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the fused gated MLP runs where it fits (see [`set_fused_mlp`]).
+pub fn fused_mlp() -> bool {
+    FUSED_MLP.load(Ordering::Relaxed)
+}
+
+/// How each fused-MLP unit first asks L2 for its whole weight slice (default
+/// [`MlpPrefetch::Off`](crate::mlp_plan::MlpPrefetch)); a hint, the same bits in every mode. An
+/// A/B knob (`reflex bench --mlp-prefetch`).
+pub fn set_mlp_prefetch(mode: crate::mlp_plan::MlpPrefetch) {
+    MLP_PREFETCH.store(mode.code(), Ordering::Relaxed);
+}
+
+/// How fused-MLP units ask L2 for their weights (see [`set_mlp_prefetch`]).
+pub fn mlp_prefetch() -> crate::mlp_plan::MlpPrefetch {
+    use crate::mlp_plan::MlpPrefetch;
+    match MLP_PREFETCH.load(Ordering::Relaxed) {
+        1 => MlpPrefetch::Bulk,
+        2 => MlpPrefetch::Lines,
+        _ => MlpPrefetch::Off,
+    }
+}
+
+/// Sets the fused MLP's CTAs per multiprocessor (default
+/// [`MLP_CTAS_PER_SM`](crate::mlp_plan::MLP_CTAS_PER_SM); 0 is taken as 1). The same bits at any
+/// count: it only decides how many units run at once. An A/B knob (`reflex bench
+/// --mlp-ctas-per-sm`).
+pub fn set_mlp_ctas_per_sm(ctas: usize) {
+    MLP_CTAS_PER_SM.store(ctas.max(1), Ordering::Relaxed);
+}
+
+/// The fused MLP's CTAs per multiprocessor (see [`set_mlp_ctas_per_sm`]).
+pub fn mlp_ctas_per_sm() -> usize {
+    MLP_CTAS_PER_SM.load(Ordering::Relaxed)
+}
+
+/// The fused MLP's plan as the switches set it: the gate/up and down plans of [`gemm_plan`]
+/// (their splits, so the bits are those of the unfused tensor-core path), over `sms` ×
+/// [`mlp_ctas_per_sm`] CTAs, with [`mlp_prefetch`]. `None` where the kernel cannot take it.
+#[cfg(feature = "cuda")]
+pub(crate) fn mlp_plan(
+    [m, d, f]: [usize; 3],
+    ldx: usize,
+    f16: bool,
+    act: crate::GluActivation,
+    sms: usize,
+) -> Option<crate::mlp_plan::TcMlpPlan> {
+    let gate_up = gemm_plan([m, 2 * f, d], ldx, 2 * f, false, f16, sms)?;
+    let down = gemm_plan([m, d, f], f, d, false, f16, sms)?;
+    crate::mlp_plan::TcMlpPlan::new(&gate_up, &down, act, sms * mlp_ctas_per_sm())
+        .map(|p| p.with_prefetch(mlp_prefetch()))
 }
 
 /// Self-test aid: while on, every output a kernel allocates is filled with NaN before the

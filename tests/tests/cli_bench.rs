@@ -53,6 +53,12 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         "fused".as_ref(),
         "--gemm-ctas-per-sm".as_ref(),
         "2".as_ref(),
+        "--fused-mlp".as_ref(),
+        "on".as_ref(),
+        "--mlp-ctas-per-sm".as_ref(),
+        "3".as_ref(),
+        "--mlp-prefetch".as_ref(),
+        "lines".as_ref(),
         "--no-capture-observe".as_ref(),
         "--head-outside-loop".as_ref(),
     ]);
@@ -100,6 +106,10 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert_eq!(j["gemm_cluster_reduce"], true);
     assert_eq!(j["gemm_glu"], true);
     assert_eq!(j["gemm_ctas_per_sm"], 2);
+    // And the fused MLP's (defaults: off, 2 CTAs per SM, no L2 requests).
+    assert_eq!(j["fused_mlp"], true);
+    assert_eq!(j["mlp_ctas_per_sm"], 3);
+    assert_eq!(j["mlp_prefetch"], "Lines");
     assert_eq!(j["tensor_cores"], false);
     // Graphs are recorded on `cuda` only: nothing is recorded on the CPU.
     assert_eq!(by("Reflex")["encode_replays"], 0);

@@ -329,6 +329,13 @@ pub struct BenchReport {
     pub gemm_glu: bool,
     /// The GEMM planner's CTAs per multiprocessor (`--gemm-ctas-per-sm`).
     pub gemm_ctas_per_sm: usize,
+    /// Whether the expert's MLP ran as one fused launch where it fits (`--fused-mlp`).
+    pub fused_mlp: bool,
+    /// The fused MLP's CTAs per multiprocessor (`--mlp-ctas-per-sm`).
+    pub mlp_ctas_per_sm: usize,
+    /// How the fused MLP's units asked L2 for their weights (`--mlp-prefetch`: `Off`, `Bulk`,
+    /// `Lines`).
+    pub mlp_prefetch: String,
     /// What the loop warmed in L2 after each QKV projection (`--l2-prefetch`): `Off`,
     /// `Attention`, `Layer` or `LayerKv`.
     pub l2_prefetch: String,
@@ -362,7 +369,7 @@ pub enum AttnCombine {
     Lanes,
 }
 
-/// `--attn-kv-prefetch`, `--attn-mask-lookahead`, `--attn-kv-early`.
+/// `--attn-kv-prefetch`, `--attn-mask-lookahead`, `--attn-kv-early`, `--fused-mlp`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum OnOff {
     /// Switched on.
@@ -652,6 +659,9 @@ fn go<M: StreamingModel + 'static>(
         gemm_cluster_reduce: reflex_kernels::gemm_cluster_reduce(),
         gemm_glu: reflex_kernels::gemm_glu(),
         gemm_ctas_per_sm: reflex_kernels::gemm_ctas_per_sm(),
+        fused_mlp: reflex_kernels::fused_mlp(),
+        mlp_ctas_per_sm: reflex_kernels::mlp_ctas_per_sm(),
+        mlp_prefetch: format!("{:?}", reflex_kernels::mlp_prefetch()),
         l2_prefetch: format!("{:?}", reflex_kernels::l2_prefetch()),
     })
 }

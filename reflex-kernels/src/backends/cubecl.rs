@@ -21,7 +21,8 @@ use crate::kernels::norm::{
     LayerNormRows, MODE_ADAPTIVE, MODE_GEMMA, MODE_LLAMA, ResidualRowNorm, RowNorm,
 };
 use crate::kernels::{
-    attention_tc, elementwise, gemm_tc, gemv, merge, pick_vector, poison, precompiled, prefetch_l2,
+    attention_tc, elementwise, gemm_tc, gemv, merge, mlp_tc, pick_vector, poison, precompiled,
+    prefetch_l2,
 };
 use crate::ops::FusedOps;
 use crate::tc_plan::TcAttentionPlan;
@@ -310,6 +311,15 @@ impl FusedOps for CubeBackend {
         act: GluActivation,
     ) -> FloatTensor<Self> {
         linear_with(x, w, None, false, Some(act))
+    }
+
+    fn mlp_glu(
+        x: FloatTensor<Self>,
+        wgu: FloatTensor<Self>,
+        wd: FloatTensor<Self>,
+        act: GluActivation,
+    ) -> FloatTensor<Self> {
+        mlp_glu(x, wgu, wd, act)
     }
 
     fn prefetch_l2(
@@ -675,6 +685,62 @@ fn linear_with(
         workspace.map(|ws| ws.handle),
     );
     out
+}
+
+/// The fused MLP ([`FusedOps::mlp_glu`]): `x` as rows the GEMM reads, the weights contiguous
+/// (as loaded), the scratch and partials from the pool, this thread's counters.
+fn mlp_glu(x: CubeTensor, wgu: CubeTensor, wd: CubeTensor, act: GluActivation) -> CubeTensor {
+    let x = row_major_16b(x);
+    let (wgu, wd) = (into_contiguous(wgu), into_contiguous(wd));
+    let (m, d, ldx) = rows_of(&x);
+    let f = wd.meta.shape()[0];
+    let client = x.client.clone();
+    let plan = crate::switch::mlp_plan(
+        [m, d, f],
+        ldx,
+        x.dtype == DType::F16,
+        act,
+        precompiled::sms(&client),
+    )
+    .expect("mlp_glu: the caller checked that the plan takes it");
+    let out = empty_like(&x, vec![m, d], x.dtype);
+    let g = empty_like(&x, vec![m, f], x.dtype);
+    let ws = (plan.workspace_len() > 0).then(|| workspace(&x, plan.workspace_len()));
+    mlp_tc::launch_tc_mlp(
+        &client,
+        &plan,
+        mlp_tc::MlpBuffers {
+            x: x.handle.clone(),
+            wgu: wgu.handle.clone(),
+            wd: wd.handle.clone(),
+            g: g.handle.clone(),
+            ws: ws.map_or_else(|| g.handle.clone(), |w| w.handle),
+            counters: mlp_counters(&x),
+            out: out.handle.clone(),
+        },
+    );
+    out
+}
+
+/// This thread's zeroed fused-MLP counters on `like`'s device. cubecl runs one stream per
+/// calling thread, so two launches that share them never run at once; every launch leaves them
+/// zero for the next, so they are made once and kept.
+fn mlp_counters(like: &CubeTensor) -> cubecl::server::Handle {
+    use std::cell::RefCell;
+    thread_local! {
+        static COUNTERS: RefCell<Vec<(burn_cubecl::CubeDevice, cubecl::server::Handle)>> =
+            const { RefCell::new(Vec::new()) };
+    }
+    COUNTERS.with(|c| {
+        let mut all = c.borrow_mut();
+        if let Some((_, h)) = all.iter().find(|(d, _)| *d == like.device) {
+            return h.clone();
+        }
+        let zeros = [0u8; crate::mlp_plan::MLP_COUNTER_WORDS * 4];
+        let h = like.client.create_from_slice(&zeros);
+        all.push((like.device.clone(), h.clone()));
+        h
+    })
 }
 
 /// The L2 prefetch of the first `used` tensors. A tensor that is not one contiguous, 16-byte

@@ -1,6 +1,6 @@
 //! Writes the hand-written CUDA texts (`src/kernels/*_tc.cu`) with the `#define`s of the plans
 //! the models run (Pi0's expert and prefix GEMMs, the loop's attention at N = 1 and N = 10 with
-//! each variant, SigLIP's double-buffered in f16, the loop's L2 prefetch), one `.cu` file per
+//! each variant, SigLIP's double-buffered in f16, the expert's fused MLP, the loop's L2 prefetch), one `.cu` file per
 //! case, for `bench/gpu/check_cuda.py` to compile with NVRTC and ptxas where there is no GPU.
 //! Needs no `cuda` feature: the plans are pure bookkeeping. Built with it, it also writes cubecl
 //! kernels' CUDA C++ (`cubecl_*.cu`, made without a device: `kernels::merge::cuda_sources`).
@@ -11,6 +11,7 @@ use std::path::PathBuf;
 
 use reflex_kernels::GluActivation;
 use reflex_kernels::PrefetchPlan;
+use reflex_kernels::mlp_plan::{MLP_CTAS_PER_SM, MlpPrefetch, TcMlpPlan};
 use reflex_kernels::tc_plan::{
     ATTN_CTAS_PER_SM, ATTN_MIN_KEYS_PER_SPLIT, TcAttentionPlan, TcGemmPlan,
 };
@@ -19,6 +20,7 @@ const COMMON: &str = include_str!("../kernels/tc_common.cuh");
 const GEMM: &str = include_str!("../kernels/gemm_tc.cu");
 const ATTENTION: &str = include_str!("../kernels/attention_tc.cu");
 const PREFETCH: &str = include_str!("../kernels/prefetch_l2.cu");
+const MLP: &str = include_str!("../kernels/mlp_tc.cu");
 /// An H100's multiprocessors: the plans' splits depend on it, the texts' validity does not.
 const SMS: usize = 132;
 
@@ -138,6 +140,25 @@ fn main() {
         "attention_siglip_f16".into(),
         siglip.defines() + COMMON + ATTENTION,
     ));
+    // The fused MLP of Pi0's expert (each way of asking L2 for its weights), and a SiLU one of one split in
+    // f16 (a wider model: the down GEMM needs no split).
+    let mlp = TcMlpPlan::pi0_expert(SMS, MLP_CTAS_PER_SM);
+    cases.push(("mlp_expert".into(), mlp.defines() + COMMON + MLP));
+    for (pf, v) in [(MlpPrefetch::Bulk, "bulk"), (MlpPrefetch::Lines, "lines")] {
+        cases.push((
+            format!("mlp_expert_pf{v}"),
+            mlp.with_prefetch(pf).defines() + COMMON + MLP,
+        ));
+    }
+    let wide = |n: usize, k: usize| TcGemmPlan::new([50, n, k], k, n, false, true, SMS);
+    let wide = TcMlpPlan::new(
+        &wide(8192, 8192).expect("a GEMM plan"),
+        &wide(8192, 4096).expect("a GEMM plan"),
+        GluActivation::Silu,
+        SMS * MLP_CTAS_PER_SM,
+    )
+    .expect("a one-split MLP plan");
+    cases.push(("mlp_wide_silu_f16".into(), wide.defines() + COMMON + MLP));
     // The loop's L2 prefetch after a QKV projection: o_proj, gate/up, down, the next QKV.
     let prefetch = PrefetchPlan::new([4_194_304, 16_777_216, 8_388_608, 5_242_880])
         .expect("the expert layer's prefetch plan");

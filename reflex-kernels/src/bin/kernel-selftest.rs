@@ -9,7 +9,7 @@
 //!
 //! Usage: `kernel-selftest [--seed N] [--json PATH] [--quick] [--only GROUP[,GROUP…]] [--dtype f32|bf16]
 //! [--device cuda|cpu]` (groups: rms_norm, adaptive, layer_norm, glu, activation, residual, rope,
-//! merge, attention, packed, gemm, prefetch; `--quick` drops the largest shapes; `--device cpu`, with the
+//! merge, attention, packed, gemm, prefetch, mlp; `--quick` drops the largest shapes; `--device cpu`, with the
 //! `cubecl-cpu` feature, runs everything on cubecl's CPU runtime through burn's cubecl backend)
 
 mod shared;
@@ -1316,6 +1316,159 @@ impl Suite {
     }
 }
 
+impl Suite {
+    /// [`reflex_kernels::mlp_glu`], the fused MLP (16-bit only): against the reference and the
+    /// f64 oracle; bitwise against the tensor-core GEMM's unfused path (the GLU epilogue, then
+    /// the down GEMM and its reduce), and the same bits at 1 and 4 CTAs per SM and with each way
+    /// of asking L2 for its weights. Every call is another launch, so each also checks that the last one left
+    /// its counters zero (a poisoned output otherwise).
+    fn mlp(&mut self, dtype: DType) {
+        use reflex_kernels::mlp_plan::MlpPrefetch;
+        use reflex_kernels::{GateUpWeights, GemmStrategy};
+        if dtype == DType::F32 {
+            return;
+        }
+        let dev = self.device.clone();
+        let mut cases = vec![
+            (DYN, EXPERT, EXPERT_MLP, GluActivation::GeluTanh),
+            (7, EXPERT, EXPERT_MLP, GluActivation::Silu),
+        ];
+        if !self.quick {
+            // Five down splits of 1,664 (26 K tiles; the last one short).
+            cases.push((DYN, 2048, 8192, GluActivation::GeluTanh));
+        }
+        for (m, d, f, act) in cases {
+            let (g, gw) = self.linear(d, f, dtype);
+            let (u, uw) = self.linear(d, f, dtype);
+            let (down, dw) = self.linear(f, d, dtype);
+            let packed = PackedGateUp::packed(g, u, act).unwrap();
+            let GateUpWeights::Packed(gate_up) = &packed.weights else {
+                unreachable!("packed")
+            };
+            let (x, xv) = normal(&mut self.rng, [m, d], 1.0, &dev, dtype);
+            let xf = f32_tensor(&xv, [m, d], &dev);
+            let r = host(
+                reference::glu(
+                    xf.clone().matmul(f32_tensor(&gw, [d, f], &dev)),
+                    xf.matmul(f32_tensor(&uw, [d, f], &dev)),
+                    act,
+                )
+                .matmul(f32_tensor(&dw, [f, d], &dev)),
+            );
+            let gl = oracle::linear(&widen(&xv), &widen(&gw), None, d, f);
+            let ul = oracle::linear(&widen(&xv), &widen(&uw), None, d, f);
+            let want = oracle::linear(&oracle::glu(&gl, &ul, act), &widen(&dw), None, f, d);
+            let fused = |ctas: usize, pf: MlpPrefetch| {
+                let was = (
+                    reflex_kernels::mlp_ctas_per_sm(),
+                    reflex_kernels::mlp_prefetch(),
+                );
+                reflex_kernels::set_mlp_ctas_per_sm(ctas);
+                reflex_kernels::set_mlp_prefetch(pf);
+                let y = with_switch(
+                    reflex_kernels::fused_mlp,
+                    reflex_kernels::set_fused_mlp,
+                    true,
+                    || reflex_kernels::mlp_glu(gate_up, &down, &x, act),
+                );
+                reflex_kernels::set_mlp_ctas_per_sm(was.0);
+                reflex_kernels::set_mlp_prefetch(was.1);
+                y.map(host)
+            };
+            let case = format!("[{m}, {d}] → {f} → {d}");
+            let Some(got) = fused(reflex_kernels::mlp_ctas_per_sm(), MlpPrefetch::Off) else {
+                self.record(
+                    "mlp_glu fused",
+                    format!("{case}: did not run"),
+                    dtype,
+                    &vec![f64::NAN; r.len()],
+                    &r,
+                    &want,
+                    true,
+                );
+                continue;
+            };
+            self.record("mlp_glu fused", case.clone(), dtype, &got, &r, &want, true);
+            let unfused = gemm_variant(false, true, 1, || {
+                let h = reflex_kernels::linear_glu(gate_up, &x, act).expect("the GLU epilogue");
+                host(
+                    reflex_kernels::matmul(h, down.weight.val(), GemmStrategy::TensorCore).unwrap(),
+                )
+            });
+            let bits = f64::MIN_POSITIVE;
+            self.record_tol(
+                "mlp_glu fused",
+                format!("{case} = unfused tensor-core, bits"),
+                dtype,
+                &got,
+                &unfused,
+                &unfused,
+                bits,
+            );
+            for (ctas, pf, v) in [
+                (1, MlpPrefetch::Off, "1 CTA/SM"),
+                (4, MlpPrefetch::Off, "4 CTAs/SM"),
+                (2, MlpPrefetch::Bulk, "bulk L2 requests"),
+                (2, MlpPrefetch::Lines, "L2 line requests"),
+            ] {
+                let Some(other) = fused(ctas, pf) else {
+                    self.record(
+                        "mlp_glu fused",
+                        format!("{case}, {v}: did not run"),
+                        dtype,
+                        &vec![f64::NAN; r.len()],
+                        &r,
+                        &want,
+                        true,
+                    );
+                    continue;
+                };
+                self.record_tol(
+                    "mlp_glu fused",
+                    format!("{case}, {v} bits"),
+                    dtype,
+                    &other,
+                    &got,
+                    &got,
+                    bits,
+                );
+            }
+        }
+        // Off, or with more rows than one skinny tile, it declines (the caller's unfused path).
+        let (g, _) = self.linear(EXPERT, EXPERT_MLP, dtype);
+        let (u, _) = self.linear(EXPERT, EXPERT_MLP, dtype);
+        let (down, _) = self.linear(EXPERT_MLP, EXPERT, dtype);
+        let packed = PackedGateUp::packed(g, u, GluActivation::GeluTanh).unwrap();
+        let GateUpWeights::Packed(gate_up) = &packed.weights else {
+            unreachable!("packed")
+        };
+        let act = GluActivation::GeluTanh;
+        let try_run = |rows: usize, on: bool| {
+            let x = Tensor::<2>::zeros([rows, EXPERT], &dev).cast(dtype);
+            with_switch(
+                reflex_kernels::fused_mlp,
+                reflex_kernels::set_fused_mlp,
+                on,
+                || reflex_kernels::mlp_glu(gate_up, &down, &x, act).is_some(),
+            )
+        };
+        let declined = [(65, true), (DYN, false)]
+            .iter()
+            .all(|&(rows, on)| !try_run(rows, on));
+        let ok = [0.0];
+        let bad = [1.0];
+        self.record_tol(
+            "mlp_glu fused",
+            "declines 65 rows, and when off".into(),
+            dtype,
+            if declined { &ok } else { &bad },
+            &ok,
+            &ok,
+            f64::MIN_POSITIVE,
+        );
+    }
+}
+
 fn main() {
     let mut seed = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -1367,7 +1520,7 @@ fn main() {
         quick,
     };
     type Group = fn(&mut Suite, DType);
-    let groups: [(&'static str, Group); 12] = [
+    let groups: [(&'static str, Group); 13] = [
         ("rms_norm", Suite::rms_norm),
         ("adaptive", Suite::adaptive),
         ("layer_norm", Suite::layer_norm),
@@ -1380,6 +1533,7 @@ fn main() {
         ("packed", Suite::packed),
         ("gemm", Suite::gemm),
         ("prefetch", Suite::prefetch),
+        ("mlp", Suite::mlp),
     ];
     for dtype in dtypes {
         println!("== {} ==", shared::dtype_name(dtype));

@@ -53,34 +53,6 @@ __device__ __forceinline__ u32 swz_a(u32 r, u32 c) {
 }
 __device__ __forceinline__ u32 swz_b(u32 r, u32 c) { return c ^ (r & 7); }
 
-// GLU: smem column `s` of a tile (one warp's WN columns: WN/2 of gate, then the same WN/2 of up)
-// as (branch 0 gate / 1 up, output column within the tile).
-__device__ __forceinline__ u32 glu_branch(u32 s) { return (s % WN) / (WN / 2); }
-__device__ __forceinline__ u32 glu_col(u32 s) { return (s / WN) * (WN / 2) + s % (WN / 2); }
-
-// `v` rounded to the operand type and back.
-__device__ __forceinline__ float round16(float v) {
-    u16 h;
-#if F16
-    asm("cvt.rn.f16.f32 %0, %1;\n" : "=h"(h) : "f"(v));
-#else
-    asm("cvt.rn.bf16.f32 %0, %1;\n" : "=h"(h) : "f"(v));
-#endif
-    return to_f32(h);
-}
-
-// `act(g)·u` of two rounded branch values, as the GLU kernel computes it (the activation in f32,
-// rounded before the product).
-__device__ __forceinline__ float glu_value(float g, float u) {
-#if GLU == 1
-    const float inner = (g + g * g * g * 0.044715f) * 0.7978846f;
-    const float a = g * 0.5f * (tanhf(inner) + 1.0f);
-#else
-    const float a = g / (1.0f + expf(-g));
-#endif
-    return round16(a) * u;
-}
-
 // The four f32 sums at this CTA's shared address `addr` over the cluster's splits, in split
 // order, plus `bias[bcol..bcol + 4]` (HAS_BIAS): one quad as `reflex_gemm_reduce` sums it.
 __device__ __forceinline__ float4 cluster_sum4(u32 addr, const u16* __restrict__ bias, u32 bcol) {
@@ -151,8 +123,8 @@ extern "C" __global__ void CLUSTER_ATTR __launch_bounds__(THREADS, 1)
             const u32 r = idx / BCH, c = idx % BCH;
             const u32 gk = k0 + r;
 #if GLU
-            const u32 oc = n0 / 2 + glu_col(c * 8);
-            const u32 gn = glu_branch(c * 8) * GLU_H + oc;
+            const u32 oc = n0 / 2 + glu_col<WN>(c * 8);
+            const u32 gn = glu_branch<WN>(c * 8) * GLU_H + oc;
             const bool ok = gk < kend && oc < GLU_H;
 #else
             const u32 gn = n0 + c * 8;

@@ -15,6 +15,7 @@ pub mod elementwise;
 pub mod gemm_tc;
 pub mod gemv;
 pub mod merge;
+pub mod mlp_tc;
 pub mod norm;
 pub(crate) mod offline;
 pub mod poison;

@@ -1,6 +1,6 @@
-// Shared by the tensor-core kernels (`gemm_tc.cu`, `attention_tc.cu`): the host prepends this
-// text to each (after the `#define`s, which must set F16: 1 for f16 operands, 0 for bf16).
-// Inline PTX only, no headers, so the text compiles wherever NVRTC runs.
+// Shared by the tensor-core kernels (`gemm_tc.cu`, `attention_tc.cu`, `mlp_tc.cu`): the host
+// prepends this text to each (after the `#define`s, which must set F16: 1 for f16 operands, 0
+// for bf16). Inline PTX only, no headers, so the text compiles wherever NVRTC runs.
 
 typedef unsigned short u16;
 typedef unsigned int u32;
@@ -77,4 +77,39 @@ __device__ __forceinline__ float4 ld_cluster4(u32 addr) {
                  : "=f"(v.x), "=f"(v.y), "=f"(v.z), "=f"(v.w)
                  : "r"(addr) : "memory");
     return v;
+}
+
+// `v` rounded to the operand type and back.
+__device__ __forceinline__ float round16(float v) {
+    u16 h;
+#if F16
+    asm("cvt.rn.f16.f32 %0, %1;\n" : "=h"(h) : "f"(v));
+#else
+    asm("cvt.rn.bf16.f32 %0, %1;\n" : "=h"(h) : "f"(v));
+#endif
+    return to_f32(h);
+}
+
+// The GLU epilogues (`gemm_tc.cu`, `mlp_tc.cu`; GLU 1: tanh GELU, otherwise SiLU): `act(g)·u`
+// of two rounded branch values, as the GLU kernel computes it (the activation in f32, rounded
+// before the product).
+__device__ __forceinline__ float glu_value(float g, float u) {
+#if GLU == 1
+    const float inner = (g + g * g * g * 0.044715f) * 0.7978846f;
+    const float a = g * 0.5f * (tanhf(inner) + 1.0f);
+#else
+    const float a = g / (1.0f + expf(-g));
+#endif
+    return round16(a) * u;
+}
+
+// Smem column `s` of a packed `[gate | up]` tile (each warp's W columns: W/2 of gate, then the
+// same W/2 of up) as (branch 0 gate / 1 up, output column within the tile).
+template <u32 W>
+__device__ __forceinline__ u32 glu_branch(u32 s) {
+    return (s % W) / (W / 2);
+}
+template <u32 W>
+__device__ __forceinline__ u32 glu_col(u32 s) {
+    return (s / W) * (W / 2) + s % (W / 2);
 }

@@ -504,9 +504,19 @@ impl GatedMlp {
         }
     }
 
+    /// One launch where the fused MLP takes it ([`reflex_kernels::mlp_glu`]: CUDA, packed
+    /// weights, the expert's few rows, [`reflex_kernels::set_fused_mlp`] on), otherwise gate/up
+    /// with the activation, then down.
+    ///
     /// # Shapes
     /// - `h`: `[..., d_model]` → `[..., d_model]`
     pub fn forward<const R: usize>(&self, h: Tensor<R>) -> crate::Result<Tensor<R>> {
+        if let GateUpWeights::Packed(gate_up) = &self.gate_up.weights
+            && let Some(y) =
+                reflex_kernels::mlp_glu(gate_up, &self.down_proj, &h, self.gate_up.activation)
+        {
+            return Ok(y);
+        }
         Ok(linear(&self.down_proj, self.gate_up.forward(h)?))
     }
 }
