@@ -17,7 +17,9 @@
 #            (bench/gpu/RESULTS.md §0)
 #   ncuattn  ncu's stall, memory, occupancy and throughput sections for NCU_KERNEL (the loop's
 #            attention) in one profiled chunk of each NCU_RUNS run -> ncu_<run>.txt. Not in the
-#            default stages; not yet run (ncu failed on an H200 in the profile stage, §0)
+#            default stages; ran on an H100 on 2026-12-22 (RESULTS §00000000000000; ncu had
+#            failed on an H200 in the profile stage, §0). NCU_KERNEL=reflex_mlp_tc NCU_SKIP=0
+#            NCU_RUNS=pi0_n1_fmlp profiles the fused MLP instead
 #   trace    the same runs with ktrace.so (CUPTI, bench/gpu/ktrace.c) injected: the extra chunk's
 #            kernels on their real timeline, so GEMM / attention / norms / idle gaps ->
 #            trace_<run>.md (trace_profile.py) and trace_<run>.csv.gz. Not in the default stages
@@ -68,8 +70,8 @@
 #                     pi0_n1_kve / pi0_kve with the next tile's K/V copies issued before S;
 #                     smolvla_hout with SmolVLA's head rows outside the loop's graph;
 #                     pi0_n1_fmlp / pi0_fmlp / pi05_fmlp the expert's MLP in one launch, with
-#                     pi0_n1_fmlp1 / _fmlp4 / _fmlp_bulk / _fmlp_lines its knobs and pi0_n1_tcglu the unfused
-#                     path of its bits)
+#                     pi0_n1_fmlp2_off / _bulk / _lines / _whole / _down and pi0_n1_fmlp1_whole its
+#                     knobs, and pi0_n1_tcglu the unfused path of its bits)
 #   RX_CHUNKS=20 RX_WARMUP=12 RX_SWEEP=10 RX_EXTRA=""   reflex bench --chunks/--warmup/--sweep-chunks, extra flags
 #                     (warm-up >= N + 1 = 11, so pi0's 10-frame window is full and recorded before timing)
 #   LEROBOT_MODELS="pi0 pi05 smolvla pi0_n10" LEROBOT_CHUNKS=30 LEROBOT_WARMUP=5 LEROBOT_SPLIT=10 T_LEROBOT=180
@@ -405,18 +407,23 @@ run_spec() {
         pi0_kvpf) spec_n10 --attn-kv-prefetch on ;;
         pi0_n1_kvpf_lanes) spec_n1 --attn-kv-prefetch on --attn-combine lanes ;;
         pi0_kvpf_lanes) spec_n10 --attn-kv-prefetch on --attn-combine lanes ;;
-        # The expert's gated MLP in one launch (--fused-mlp on; off by default until measured):
-        # at 2 CTAs per SM (the default), 1 and 4, with each way of asking L2 for its weights
-        # (bulk: measured 1.34x slower than the unfused loop at N=1); pi0_n1_tcglu is the
-        # unfused path whose bits it has (the tensor-core GEMM with the GLU epilogue, not
-        # cuBLASLt), so the fusion and the GEMM library are told apart.
+        # The expert's gated MLP in one launch (--fused-mlp on; off by default: Pi0 N=1's loop
+        # 1.14x slower with it on an H100, 2026-12-22) on its default knobs (1 CTA per SM, down's
+        # weights requested at the start); _fmlp2_* at 2 CTAs per SM with each way of asking L2
+        # for the weights (all measured slower, RESULTS §00000000000000), _fmlp1_whole at 1 with
+        # all of both requested; pi0_n1_tcglu is the unfused path whose bits it has (the
+        # tensor-core GEMM with the GLU epilogue, not cuBLASLt), so the fusion and the GEMM
+        # library are told apart.
         pi0_n1_fmlp) spec_n1 --fused-mlp on ;;
         pi0_fmlp) spec_n10 --fused-mlp on ;;
         pi05_fmlp) want=$T_PI05; args="--random pi05 --dtype bf16 --window 1 --windows 1 --fused-mlp on" ;;
-        pi0_n1_fmlp1) spec_n1 --fused-mlp on --mlp-ctas-per-sm 1 ;;
-        pi0_n1_fmlp4) spec_n1 --fused-mlp on --mlp-ctas-per-sm 4 ;;
-        pi0_n1_fmlp_bulk) spec_n1 --fused-mlp on --mlp-prefetch bulk ;;
-        pi0_n1_fmlp_lines) spec_n1 --fused-mlp on --mlp-prefetch lines ;;
+        pi0_n1_fmlp2_off) spec_n1 --fused-mlp on --mlp-ctas-per-sm 2 --mlp-prefetch off ;;
+        pi0_n1_fmlp2_bulk) spec_n1 --fused-mlp on --mlp-ctas-per-sm 2 --mlp-prefetch bulk ;;
+        pi0_n1_fmlp2_lines) spec_n1 --fused-mlp on --mlp-ctas-per-sm 2 --mlp-prefetch lines ;;
+        pi0_n1_fmlp2_whole) spec_n1 --fused-mlp on --mlp-ctas-per-sm 2 --mlp-prefetch whole ;;
+        pi0_n1_fmlp2_down) spec_n1 --fused-mlp on --mlp-ctas-per-sm 2 --mlp-prefetch down ;;
+        pi0_n1_fmlp1_whole) spec_n1 --fused-mlp on --mlp-ctas-per-sm 1 --mlp-prefetch whole ;;
+        pi0_n1_tcglu) spec_n1 --cublaslt-min-rows 65 --gemm-glu fused ;;
         pi0_n1_tcglu) spec_n1 --cublaslt-min-rows 65 --gemm-glu fused ;;
         # pi0 at N=10 without the N sweep (the ab stage's N=10 baseline: shorter than pi0).
         pi0_n10) spec_n10 ;;
@@ -503,7 +510,7 @@ short_run_args() {
         pi0_n1_pf) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --l2-prefetch layer" ;;
         pi0_pf) echo "--random pi0 --dtype bf16 --window 10 --windows 1 --warmup 12 --l2-prefetch layer" ;;
         pi0_n1_fmlp) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --fused-mlp on" ;;
-        pi0_n1_fmlp_lines) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --fused-mlp on --mlp-prefetch lines" ;;
+        pi0_n1_fmlp2_whole) echo "--random pi0 --dtype bf16 --window 1 --windows 1 --warmup 3 --fused-mlp on --mlp-ctas-per-sm 2 --mlp-prefetch whole" ;;
         pi05) echo "--random pi05 --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         smolvla) echo "--random smolvla --dtype bf16 --window 1 --windows 1 --warmup 3" ;;
         *) return 1 ;;

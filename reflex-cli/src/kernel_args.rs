@@ -30,16 +30,18 @@ pub struct GemmArgs {
     /// The expert's gated MLP (gate/up, GLU, down and its split sum) in one launch where it fits
     /// (`on`: at most 64 rows, packed weights, bf16/f16 on CUDA; the tensor-core GEMM's bits,
     /// not cuBLASLt's) or as separate projections (`off`). Default: the library's
-    /// (`reflex_kernels::fused_mlp`, off). An A/B knob.
+    /// (`reflex_kernels::fused_mlp`, off: Pi0 N=1's loop measured 1.14× slower with it on an
+    /// H100). An A/B knob.
     #[arg(long, value_enum)]
     pub fused_mlp: Option<crate::commands::bench::OnOff>,
-    /// The fused MLP's CTAs per multiprocessor (default 2): how many of its work units run at
+    /// The fused MLP's CTAs per multiprocessor (default 1): how many of its work units run at
     /// once. The same bits at any count. An A/B knob.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=8))]
     pub mlp_ctas_per_sm: Option<u16>,
-    /// How each fused-MLP unit first asks L2 for its weights: `off` (the default), `bulk`
+    /// How the fused MLP asks L2 for its weights: `off`; per unit for its own slice, `bulk`
     /// (Hopper's bulk prefetch, one request per weight row) or `lines` (`prefetch.global.L2`,
-    /// one per 32-byte sector). The same bits in every mode. An A/B knob.
+    /// one per 32-byte sector); at the start, all of gate/up and down (`whole`) or down alone
+    /// (`down`, the default). The same bits in every mode. An A/B knob.
     #[arg(long, value_enum)]
     pub mlp_prefetch: Option<MlpPrefetchArg>,
 }
@@ -77,6 +79,10 @@ pub enum MlpPrefetchArg {
     Bulk,
     /// One `prefetch.global.L2` per 32-byte sector.
     Lines,
+    /// All of both weights, at the start.
+    Whole,
+    /// All of down, at the start.
+    Down,
 }
 
 impl From<MlpPrefetchArg> for reflex_kernels::mlp_plan::MlpPrefetch {
@@ -85,6 +91,8 @@ impl From<MlpPrefetchArg> for reflex_kernels::mlp_plan::MlpPrefetch {
             MlpPrefetchArg::Off => Self::Off,
             MlpPrefetchArg::Bulk => Self::Bulk,
             MlpPrefetchArg::Lines => Self::Lines,
+            MlpPrefetchArg::Whole => Self::Whole,
+            MlpPrefetchArg::Down => Self::Down,
         }
     }
 }

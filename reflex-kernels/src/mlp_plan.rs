@@ -15,17 +15,25 @@ pub const MLP_MAX_COUNTERS: usize = 256;
 pub const MLP_MAX_CTAS: usize = 1024;
 /// u32s of the counter buffer: the counters, then the slots.
 pub const MLP_COUNTER_WORDS: usize = MLP_MAX_COUNTERS + MLP_MAX_CTAS;
-/// How each fused-MLP unit asks L2 for its weight slice before it multiplies (a hint: the same
-/// bits in every mode).
+/// How the fused MLP asks L2 for its weights (a hint: the same bits in every mode). Pi0 N=1's
+/// loop with the fused MLP, interleaved on one H100 (2026-12-22, bench/gpu/RESULTS.md
+/// §00000000000000), against the unfused loop's 9.12-9.18 ms: `Off` 10.60 ms at 2 CTAs per SM,
+/// `Bulk` 12.27, `Lines` 11.18, `Whole` 10.94 (10.72 at 1 CTA per SM), `Down` 10.69 (**10.40 at
+/// 1 CTA per SM**, the defaults).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
 pub enum MlpPrefetch {
     /// No request: the cp.async pipeline's own loads.
-    #[default]
     Off,
     /// Hopper's bulk L2 prefetch, one request per weight row segment (64-128 bytes).
     Bulk,
     /// `prefetch.global.L2`, one per 32-byte sector, spread over the CTA's threads.
     Lines,
+    /// At the kernel's start, all of gate/up and down in 4 KiB bulk prefetches shared out over
+    /// the grid (every byte requested before the first unit runs).
+    Whole,
+    /// As [`MlpPrefetch::Whole`], down alone (it streams while gate/up runs). The default.
+    #[default]
+    Down,
 }
 
 impl MlpPrefetch {
@@ -35,14 +43,16 @@ impl MlpPrefetch {
             Self::Off => 0,
             Self::Bulk => 1,
             Self::Lines => 2,
+            Self::Whole => 3,
+            Self::Down => 4,
         }
     }
 }
 
-/// Fused-MLP CTAs per multiprocessor by default ([`crate::set_mlp_ctas_per_sm`] sets another):
-/// with two, the down units' CTAs start, and ask L2 for their weights, while the gate/up units
-/// still stream theirs.
-pub const MLP_CTAS_PER_SM: usize = 2;
+/// Fused-MLP CTAs per multiprocessor by default ([`crate::set_mlp_ctas_per_sm`] sets another).
+/// One measured faster than two (10.40 vs 10.69 ms for Pi0 N=1's loop with [`MlpPrefetch::Down`],
+/// H100, 2026-12-22): with two, gate/up units may share a multiprocessor.
+pub const MLP_CTAS_PER_SM: usize = 1;
 
 /// The fused `down(act(gate(x))·up(x))` of `m` rows as `mlp_tc.cu` runs it: every gate/up unit
 /// is one skinny tile of the unsplit gate/up plan (GLU epilogue), every down unit one split of
@@ -117,7 +127,7 @@ impl TcMlpPlan {
             down_ksplit: down.ksplit,
             down_splits: down.splits,
             grid: 0,
-            prefetch: MlpPrefetch::Off,
+            prefetch: MlpPrefetch::Down,
         };
         if plan.counters() > MLP_MAX_COUNTERS {
             return None;
@@ -214,6 +224,7 @@ mod tests {
     #[test]
     fn pi0s_expert_mlp_is_128_gate_up_units_then_8_splits_of_16_tiles() {
         let p = TcMlpPlan::pi0_expert(132, 2);
+        assert_eq!(p.prefetch, MlpPrefetch::default());
         assert_eq!((p.m, p.d, p.f, p.ldx), (51, 1024, 4096, 1024));
         assert_eq!(p.gate_up_units(), 128);
         assert_eq!((p.down_splits, p.down_ksplit, p.down_tiles()), (8, 512, 16));
@@ -228,11 +239,17 @@ mod tests {
             "#define DKS 512\n",
             "#define DSPLITS 8\n",
             "#define GLU 1\n",
-            "#define PF 0\n",
+            "#define PF 4\n",
         ] {
             assert!(defs.contains(want), "{want:?} in {defs}");
         }
-        for (pf, code) in [(MlpPrefetch::Bulk, 1), (MlpPrefetch::Lines, 2)] {
+        for (pf, code) in [
+            (MlpPrefetch::Off, 0),
+            (MlpPrefetch::Bulk, 1),
+            (MlpPrefetch::Lines, 2),
+            (MlpPrefetch::Whole, 3),
+            (MlpPrefetch::Down, 4),
+        ] {
             assert!(
                 p.with_prefetch(pf)
                     .defines()

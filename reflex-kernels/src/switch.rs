@@ -24,7 +24,7 @@ static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
 static GEMM_GLU: AtomicBool = AtomicBool::new(false);
 static GEMM_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(1);
 static FUSED_MLP: AtomicBool = AtomicBool::new(false);
-static MLP_PREFETCH: AtomicUsize = AtomicUsize::new(0);
+static MLP_PREFETCH: AtomicUsize = AtomicUsize::new(4);
 static MLP_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::mlp_plan::MLP_CTAS_PER_SM);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
@@ -260,7 +260,9 @@ pub(crate) fn gemm_plan(
         .map(|p| p.with_cluster(gemm_cluster_reduce()))
 }
 
-/// Turns the fused gated MLP on or off (off by default until measured): with it on, an MLP of
+/// Turns the fused gated MLP on or off (off by default: Pi0 N=1's loop measured 1.141× slower
+/// with it, 10.40 vs 9.12 ms, interleaved on one H100, 2026-12-22; its best knobs, the
+/// defaults, and the others in [`MlpPrefetch`](crate::mlp_plan::MlpPrefetch)): with it on, an MLP of
 /// at most one skinny tile of rows (the expert's 50-51 action tokens) whose two GEMM plans chain
 /// ([`TcMlpPlan::new`](crate::mlp_plan::TcMlpPlan::new)) runs gate/up, the GLU, the down GEMM
 /// and its split sum in one launch (`kernels/mlp_tc.cu`), bitwise the tensor-core GEMM's
@@ -274,8 +276,8 @@ pub fn fused_mlp() -> bool {
     FUSED_MLP.load(Ordering::Relaxed)
 }
 
-/// How each fused-MLP unit first asks L2 for its whole weight slice (default
-/// [`MlpPrefetch::Off`](crate::mlp_plan::MlpPrefetch)); a hint, the same bits in every mode. An
+/// How the fused MLP asks L2 for its weights (default
+/// [`MlpPrefetch::Down`](crate::mlp_plan::MlpPrefetch)); a hint, the same bits in every mode. An
 /// A/B knob (`reflex bench --mlp-prefetch`).
 pub fn set_mlp_prefetch(mode: crate::mlp_plan::MlpPrefetch) {
     MLP_PREFETCH.store(mode.code(), Ordering::Relaxed);
@@ -287,6 +289,8 @@ pub fn mlp_prefetch() -> crate::mlp_plan::MlpPrefetch {
     match MLP_PREFETCH.load(Ordering::Relaxed) {
         1 => MlpPrefetch::Bulk,
         2 => MlpPrefetch::Lines,
+        3 => MlpPrefetch::Whole,
+        4 => MlpPrefetch::Down,
         _ => MlpPrefetch::Off,
     }
 }

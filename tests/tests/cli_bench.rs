@@ -106,7 +106,7 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert_eq!(j["gemm_cluster_reduce"], true);
     assert_eq!(j["gemm_glu"], true);
     assert_eq!(j["gemm_ctas_per_sm"], 2);
-    // And the fused MLP's (defaults: off, 2 CTAs per SM, no L2 requests).
+    // And the fused MLP's (defaults: off, 1 CTA per SM, down requested at the start).
     assert_eq!(j["fused_mlp"], true);
     assert_eq!(j["mlp_ctas_per_sm"], 3);
     assert_eq!(j["mlp_prefetch"], "Lines");

@@ -144,7 +144,12 @@ fn main() {
     // f16 (a wider model: the down GEMM needs no split).
     let mlp = TcMlpPlan::pi0_expert(SMS, MLP_CTAS_PER_SM);
     cases.push(("mlp_expert".into(), mlp.defines() + COMMON + MLP));
-    for (pf, v) in [(MlpPrefetch::Bulk, "bulk"), (MlpPrefetch::Lines, "lines")] {
+    for (pf, v) in [
+        (MlpPrefetch::Bulk, "bulk"),
+        (MlpPrefetch::Lines, "lines"),
+        (MlpPrefetch::Whole, "whole"),
+        (MlpPrefetch::Down, "down"),
+    ] {
         cases.push((
             format!("mlp_expert_pf{v}"),
             mlp.with_prefetch(pf).defines() + COMMON + MLP,

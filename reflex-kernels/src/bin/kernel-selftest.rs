@@ -1376,7 +1376,7 @@ impl Suite {
                 y.map(host)
             };
             let case = format!("[{m}, {d}] → {f} → {d}");
-            let Some(got) = fused(reflex_kernels::mlp_ctas_per_sm(), MlpPrefetch::Off) else {
+            let Some(got) = fused(2, MlpPrefetch::Off) else {
                 self.record(
                     "mlp_glu fused",
                     format!("{case}: did not run"),
@@ -1407,9 +1407,16 @@ impl Suite {
             );
             for (ctas, pf, v) in [
                 (1, MlpPrefetch::Off, "1 CTA/SM"),
+                (
+                    1,
+                    MlpPrefetch::Down,
+                    "1 CTA/SM, down requested (the defaults)",
+                ),
                 (4, MlpPrefetch::Off, "4 CTAs/SM"),
                 (2, MlpPrefetch::Bulk, "bulk L2 requests"),
                 (2, MlpPrefetch::Lines, "L2 line requests"),
+                (2, MlpPrefetch::Whole, "whole weights requested"),
+                (2, MlpPrefetch::Down, "down requested"),
             ] {
                 let Some(other) = fused(ctas, pf) else {
                     self.record(

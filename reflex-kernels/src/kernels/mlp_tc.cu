@@ -18,8 +18,10 @@
 //
 // The host (`mlp_tc.rs`) prepends the `#define`s: M (rows, at most 64), D (model width), F
 // (hidden width), LDX (x's row stride), F16 (0 = bf16), GLU (1 tanh GELU, 2 SiLU), DKS (K per
-// down split, a multiple of 64), DSPLITS, PF (how each unit first asks L2 for its weights: 0 not,
-// 1 one bulk prefetch per row, 2 one `prefetch.global.L2` per 32-byte sector), SLOTS
+// down split, a multiple of 64), DSPLITS, PF (how the kernel asks L2 for its weights: 0 not; each
+// unit for its own slice, 1 one bulk prefetch per row, 2 one `prefetch.global.L2` per 32-byte
+// sector; at the start, the grid's CTAs share out 4 KiB bulk prefetches of all of gate/up and
+// down, 3, or of down alone, 4), SLOTS
 // (where the CTAs' slots start in `ctr`).
 // Buffers: x [M, LDX], wgu [D, 2F] (`[gate | up]`), wd [F, D], g [M, F] (scratch), ws
 // [DSPLITS, M, D] f32 (partials; unused with one split), ctr (u32: counters, zero at launch and
@@ -74,14 +76,33 @@ __device__ __forceinline__ float4 ld_cg4(const float* p) {
     float4 v;
     asm volatile("ld.global.cg.v4.f32 {%0,%1,%2,%3}, [%4];\n"
                  : "=f"(v.x), "=f"(v.y), "=f"(v.z), "=f"(v.w)
-                 : "l"(p) : "memory");
+                 : "l"(p));
     return v;
+}
+
+// PF 3 and 4: this CTA's share of `bytes` (a multiple of 16) at `p`, in chunks of 4 KiB, one
+// bulk prefetch each, spread over the grid's threads.
+__device__ __forceinline__ void warm_share(const u16* p, size_t bytes, u32 tid) {
+#if __CUDA_ARCH__ >= 900
+    const size_t threads = (size_t)gridDim.x * THREADS;
+    for (size_t off = ((size_t)blockIdx.x * THREADS + tid) * 4096; off < bytes;
+         off += threads * 4096) {
+        const u32 size = (u32)(bytes - off < 4096 ? bytes - off : 4096);
+        asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;\n" ::"l"((const char*)p + off),
+                     "r"(size)
+                     : "memory");
+    }
+#else
+    (void)p, (void)bytes, (void)tid;
+#endif
 }
 
 // Asks L2 for `rows` rows of `bytes` bytes (a multiple of 16) at `p`, `stride` bytes apart: PF 1
 // one bulk prefetch per row, PF 2 one `prefetch.global.L2` per whole 32-byte sector.
 __device__ __forceinline__ void warm_rows(const u16* p, u32 rows, u32 bytes, u32 stride, u32 tid) {
-#if PF == 1 && __CUDA_ARCH__ >= 900
+#if PF >= 3
+    (void)p, (void)rows, (void)bytes, (void)stride, (void)tid;  // the whole weights, at the start
+#elif PF == 1 && __CUDA_ARCH__ >= 900
     for (u32 r = tid; r < rows; r += THREADS) {
         const char* a = (const char*)p + (size_t)r * stride;
         asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;\n" ::"l"(a), "r"(bytes)
@@ -225,6 +246,12 @@ extern "C" __global__ void __launch_bounds__(THREADS)
     float acc[MT][NT][4];
 
     u32* slot = &ctr[SLOTS + blockIdx.x];
+#if PF == 3
+    warm_share(wgu, (size_t)D * 2 * F * 2, tid);
+#endif
+#if PF >= 3
+    warm_share(wd, (size_t)F * D * 2, tid);
+#endif
     for (;;) {
         __syncthreads();  // the last unit's shared memory and slot are read
         u32 ticket = 0;
@@ -297,24 +324,39 @@ extern "C" __global__ void __launch_bounds__(THREADS)
 #if DSPLITS > 1
         if (publish(&ctr[C_COL + tile], slot, tid) == DSPLITS - 1) {
             // The tile's last split: sum the partials in split order, as the reduce kernel does.
+            // Every split of two quads is loaded before either is summed, so the loads wait
+            // on L2 together rather than one after another.
             __threadfence();
-            for (u32 q = tid; q < BM * BN / 4; q += THREADS) {
-                const u32 row = q / (BN / 4), col = n0 + (q % (BN / 4)) * 4;
-                if (row >= M || col >= D) continue;
-                const size_t at = (size_t)row * D + col;
-                float4 s = ld_cg4(ws + at);
+            constexpr u32 QUADS = BM * BN / 4;
+            for (u32 q0 = tid; q0 < QUADS; q0 += 2 * THREADS) {
+                float4 v[2][DSPLITS];
+                size_t at[2];
+                bool ok[2];
 #pragma unroll
-                for (u32 p = 1; p < DSPLITS; ++p) {
-                    const float4 v = ld_cg4(ws + (size_t)p * M * D + at);
-                    s.x += v.x;
-                    s.y += v.y;
-                    s.z += v.z;
-                    s.w += v.w;
+                for (u32 h = 0; h < 2; ++h) {
+                    const u32 q = q0 + h * THREADS;
+                    const u32 row = q / (BN / 4), col = n0 + (q % (BN / 4)) * 4;
+                    ok[h] = q < QUADS && row < M && col < D;
+                    at[h] = ok[h] ? (size_t)row * D + col : 0;
+#pragma unroll
+                    for (u32 p = 0; p < DSPLITS; ++p) v[h][p] = ld_cg4(ws + (size_t)p * M * D + at[h]);
                 }
-                uint2 packed;
-                packed.x = pack2(s.x, s.y);
-                packed.y = pack2(s.z, s.w);
-                *(uint2*)(out + at) = packed;
+#pragma unroll
+                for (u32 h = 0; h < 2; ++h) {
+                    float4 s = v[h][0];
+#pragma unroll
+                    for (u32 p = 1; p < DSPLITS; ++p) {
+                        s.x += v[h][p].x;
+                        s.y += v[h][p].y;
+                        s.z += v[h][p].z;
+                        s.w += v[h][p].w;
+                    }
+                    if (!ok[h]) continue;
+                    uint2 packed;
+                    packed.x = pack2(s.x, s.y);
+                    packed.y = pack2(s.z, s.w);
+                    *(uint2*)(out + at[h]) = packed;
+                }
             }
         }
 #endif
