@@ -68,6 +68,8 @@
 #                     (the default since 2026-12-22; pi0_n1_nomla / pi0_nomla without;
 #                     pi0_n1_mla_c4 / pi0_mla_c4: and the scores in four chains);
 #                     pi0_n1_kve / pi0_kve with the next tile's K/V copies issued before S;
+#                     pi0_n1_hs / pi0_hs (3 CTAs/SM) and pi0_n1_hs2 / pi0_hs2 with V's columns
+#                     over two CTAs per row block;
 #                     smolvla_hout with SmolVLA's head rows outside the loop's graph;
 #                     pi0_n1_fmlp / pi0_fmlp / pi05_fmlp the expert's MLP in one launch, with
 #                     pi0_n1_fmlp2_off / _bulk / _lines / _whole / _down and pi0_n1_fmlp1_whole its
@@ -403,6 +405,13 @@ run_spec() {
         # slower at N=10, 1.006x at N=1 on an H100, 2026-12-22).
         pi0_n1_kve) spec_n1 --attn-kv-early on ;;
         pi0_kve) spec_n10 --attn-kv-early on ;;
+        # pi0_n1 / pi0 at N=10 with each row block's V columns over two CTAs (--attn-head-split
+        # on; off by default, not yet measured: 160 registers, so 3 CTAs per SM fit), at 3 CTAs
+        # per SM (_hs) and at the default 2 (_hs2).
+        pi0_n1_hs) spec_n1 --attn-head-split on --attn-ctas-per-sm 3 ;;
+        pi0_hs) spec_n10 --attn-head-split on --attn-ctas-per-sm 3 ;;
+        pi0_n1_hs2) spec_n1 --attn-head-split on ;;
+        pi0_hs2) spec_n10 --attn-head-split on ;;
         pi0_n1_kvpf) spec_n1 --attn-kv-prefetch on ;;
         pi0_kvpf) spec_n10 --attn-kv-prefetch on ;;
         pi0_n1_kvpf_lanes) spec_n1 --attn-kv-prefetch on --attn-combine lanes ;;

@@ -38,7 +38,7 @@
 //! | [`prefetch_l2`] | up to four weights per launch warmed in L2 by Hopper's bulk prefetch (`kernels/prefetch_l2.cu`), issued after each layer's QKV projection so the loop's GEMMs find their weights there ([`set_l2_prefetch`], off by default: on an H100 it made the loop 1.07-1.09× slower); the kernel ends before the copies do | nothing (no L2 to warm) |
 //! | [`mlp_glu`] | bf16/f16 with [`set_fused_mlp`] on (off by default: measured 1.14× slower in Pi0 N=1's loop): the whole gated MLP of at most 64 rows in one persistent launch (`kernels/mlp_tc.cu`, [`mlp_plan::TcMlpPlan`]: gate/up units with the GLU, then the down GEMM's split tiles, from one ticket counter; the last split of a tile sums them), bitwise the tensor-core GEMM's unfused path; `None` elsewhere | gate/up with the GLU, then down |
 //! | [`matmul`] | `x·w` with an explicit [`GemmStrategy`]: the tensor-core GEMM, burn's autotuned matmul or cubek's default strategy, for the GEMM A/B of `kernel-bench` | `x.matmul(w)` |
-//! | [`dynamic_attention`] | bf16/f16: tensor-core flash decoding (`kernels/attention_tc.cu`: a KV head's (token, head) rows as one mma problem, 64 rows × one key split per CTA, f32 online softmax, head dims padded to a multiple of 64; by default double-buffered where they pad to 128 or more, half of Q in registers and two K/V slots, with the split partials normalised in the operand type and, from 16 splits, combined over up to 8 lanes per output; [`set_attention_double_buffer`], [`set_attention_partials_16bit`], [`set_attention_s_chains4`], [`set_attention_combine_lanes`], [`set_attention_kv_prefetch`], [`set_attention_mask_lookahead`] (on) and [`set_attention_kv_early`] are the A/B switches); f32: FFMA flash decoding, one cube per (key split, query token, KV head), one plane per query head; a combine kernel over splits | reflex-models' `attention` |
+//! | [`dynamic_attention`] | bf16/f16: tensor-core flash decoding (`kernels/attention_tc.cu`: a KV head's (token, head) rows as one mma problem, 64 rows × one key split per CTA, f32 online softmax, head dims padded to a multiple of 64; by default double-buffered where they pad to 128 or more, half of Q in registers and two K/V slots, with the split partials normalised in the operand type and, from 16 splits, combined over up to 8 lanes per output; [`set_attention_double_buffer`], [`set_attention_partials_16bit`], [`set_attention_s_chains4`], [`set_attention_combine_lanes`], [`set_attention_kv_prefetch`], [`set_attention_mask_lookahead`] (on), [`set_attention_kv_early`] and [`set_attention_head_split`] (V's columns over two CTAs per row block; built, not yet measured) are the A/B switches); f32: FFMA flash decoding, one cube per (key split, query token, KV head), one plane per query head; a combine kernel over splits | reflex-models' `attention` |
 //!
 //! ## Tolerances (GPU self-test, `‖got − want‖₂ / ‖want‖₂`)
 //!
@@ -138,14 +138,14 @@ pub use profiler::{ProfilerRange, profiler_range};
 pub use residual::gated_residual;
 pub use rope::rope;
 pub use switch::{
-    attention_combine_lanes, attention_ctas_per_sm, attention_double_buffer, attention_kv_early,
-    attention_kv_prefetch, attention_mask_lookahead, attention_min_keys, attention_partials_16bit,
-    attention_s_chains4, cublaslt_enabled, cublaslt_min_rows, fused_enabled, fused_mlp,
-    gemm_cluster_reduce, gemm_ctas_per_sm, gemm_glu, is_kernel_device, mlp_ctas_per_sm,
-    mlp_prefetch, poison_outputs, set_attention_combine_lanes, set_attention_ctas_per_sm,
-    set_attention_double_buffer, set_attention_kv_early, set_attention_kv_prefetch,
-    set_attention_mask_lookahead, set_attention_min_keys, set_attention_partials_16bit,
-    set_attention_s_chains4, set_cublaslt, set_cublaslt_min_rows, set_fused, set_fused_mlp,
-    set_gemm_cluster_reduce, set_gemm_ctas_per_sm, set_gemm_glu, set_mlp_ctas_per_sm,
-    set_mlp_prefetch, set_tensor_cores, tensor_cores_enabled,
+    attention_combine_lanes, attention_ctas_per_sm, attention_double_buffer, attention_head_split,
+    attention_kv_early, attention_kv_prefetch, attention_mask_lookahead, attention_min_keys,
+    attention_partials_16bit, attention_s_chains4, cublaslt_enabled, cublaslt_min_rows,
+    fused_enabled, fused_mlp, gemm_cluster_reduce, gemm_ctas_per_sm, gemm_glu, is_kernel_device,
+    mlp_ctas_per_sm, mlp_prefetch, poison_outputs, set_attention_combine_lanes,
+    set_attention_ctas_per_sm, set_attention_double_buffer, set_attention_head_split,
+    set_attention_kv_early, set_attention_kv_prefetch, set_attention_mask_lookahead,
+    set_attention_min_keys, set_attention_partials_16bit, set_attention_s_chains4, set_cublaslt,
+    set_cublaslt_min_rows, set_fused, set_fused_mlp, set_gemm_cluster_reduce, set_gemm_ctas_per_sm,
+    set_gemm_glu, set_mlp_ctas_per_sm, set_mlp_prefetch, set_tensor_cores, tensor_cores_enabled,
 };

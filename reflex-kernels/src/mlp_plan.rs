@@ -127,7 +127,7 @@ impl TcMlpPlan {
             down_ksplit: down.ksplit,
             down_splits: down.splits,
             grid: 0,
-            prefetch: MlpPrefetch::Down,
+            prefetch: MlpPrefetch::default(),
         };
         if plan.counters() > MLP_MAX_COUNTERS {
             return None;
@@ -224,7 +224,7 @@ mod tests {
     #[test]
     fn pi0s_expert_mlp_is_128_gate_up_units_then_8_splits_of_16_tiles() {
         let p = TcMlpPlan::pi0_expert(132, 2);
-        assert_eq!(p.prefetch, MlpPrefetch::default());
+        assert_eq!(p.prefetch, MlpPrefetch::Down);
         assert_eq!((p.m, p.d, p.f, p.ldx), (51, 1024, 4096, 1024));
         assert_eq!(p.gate_up_units(), 128);
         assert_eq!((p.down_splits, p.down_ksplit, p.down_tiles()), (8, 512, 16));

@@ -18,6 +18,7 @@ static ATTN_COMBINE_LANES: AtomicBool = AtomicBool::new(true);
 static ATTN_KV_PREFETCH: AtomicBool = AtomicBool::new(false);
 static ATTN_MASK_LOOKAHEAD: AtomicBool = AtomicBool::new(true);
 static ATTN_KV_EARLY: AtomicBool = AtomicBool::new(false);
+static ATTN_HEAD_SPLIT: AtomicBool = AtomicBool::new(false);
 static ATTN_DOUBLE_BUFFER: AtomicBool = AtomicBool::new(true);
 static ATTN_MIN_KEYS: AtomicUsize = AtomicUsize::new(crate::tc_plan::ATTN_MIN_KEYS_PER_SPLIT);
 static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
@@ -258,6 +259,21 @@ pub(crate) fn gemm_plan(
 ) -> Option<crate::tc_plan::TcGemmPlan> {
     crate::tc_plan::TcGemmPlan::new(mnk, lda, ldb, has_bias, f16, sms * gemm_ctas_per_sm())
         .map(|p| p.with_cluster(gemm_cluster_reduce()))
+}
+
+/// Runs each row block of the double-buffered attention as two CTAs, each with every score but
+/// half of V's columns and of the output (off by default: built on 2026-12-22 after ncu showed
+/// the loop's attention latency-bound, one eligible warp per scheduler or fewer, and not yet
+/// measured on a GPU). Half the accumulators per thread, twice the CTAs; the planner halves the
+/// key splits to keep one wave. The same bits as one CTA per row block under the same splits
+/// (kernel-selftest). An A/B switch (`reflex bench --attn-head-split`).
+pub fn set_attention_head_split(enabled: bool) {
+    ATTN_HEAD_SPLIT.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the attention splits V's columns over two CTAs (see [`set_attention_head_split`]).
+pub fn attention_head_split() -> bool {
+    ATTN_HEAD_SPLIT.load(Ordering::Relaxed)
 }
 
 /// Turns the fused gated MLP on or off (off by default: Pi0 N=1's loop measured 1.141× slower

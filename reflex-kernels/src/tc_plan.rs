@@ -318,6 +318,11 @@ pub struct TcAttentionPlan {
     /// The double-buffered kernel issues each next tile's copies before S rather than after it
     /// ([`crate::set_attention_kv_early`]); the single-buffered kernel ignores it.
     pub kv_early: bool,
+    /// Each row block runs as two double-buffered CTAs, each with every score but half of V's
+    /// columns and of the output (half the accumulators per thread, twice the CTAs;
+    /// [`crate::set_attention_head_split`]). The same bits as one CTA per row block under the
+    /// same key splits.
+    pub head_split: bool,
 }
 
 /// Most lanes the combine spreads one output's splits over.
@@ -378,6 +383,7 @@ impl TcAttentionPlan {
             kv_prefetch: false,
             mask_lookahead: false,
             kv_early: false,
+            head_split: false,
         })
     }
 
@@ -448,6 +454,40 @@ impl TcAttentionPlan {
         Self { kv_early, ..self }
     }
 
+    /// The same plan with each row block's V columns split over two CTAs (`true`, on the
+    /// double-buffered kernel where the padded head dim is a multiple of 128; otherwise as it
+    /// is), its key splits halved while the doubled row blocks would not fit one wave of
+    /// `slots` resident CTAs (as [`TcAttentionPlan::new`] took them).
+    pub fn with_head_split(self, head_split: bool, slots: usize) -> Self {
+        let fits = self.double_buffer && self.head_dim.next_multiple_of(64).is_multiple_of(128);
+        if !head_split || !fits {
+            return Self {
+                head_split: false,
+                ..self
+            };
+        }
+        let blocks = 2 * self.rows().div_ceil(ATTN_ROWS) * self.batch * self.kv_heads;
+        let (mut per_split, mut splits) = (self.per_split, self.splits);
+        while splits > 1 && splits * blocks > slots {
+            per_split = self
+                .tk
+                .div_ceil(splits.div_ceil(2))
+                .next_multiple_of(ATTN_KEYS);
+            splits = self.tk.div_ceil(per_split);
+        }
+        Self {
+            head_split: true,
+            per_split,
+            splits,
+            ..self
+        }
+    }
+
+    /// CTAs of one row block: 2 with [`TcAttentionPlan::head_split`], else 1.
+    pub fn row_block_ctas(&self) -> usize {
+        if self.head_split { 2 } else { 1 }
+    }
+
     /// The same plan with its split partials in the operand type (`true`) or f32.
     pub fn with_part16(self, part16: bool) -> Self {
         Self { part16, ..self }
@@ -475,11 +515,11 @@ impl TcAttentionPlan {
         self.tq * (self.heads / self.kv_heads)
     }
 
-    /// The partial kernel's grid: `(splits, row blocks, batch·KV heads)`.
+    /// The partial kernel's grid: `(splits, row blocks × their CTAs, batch·KV heads)`.
     pub fn grid(&self) -> [u32; 3] {
         [
             self.splits as u32,
-            self.rows().div_ceil(ATTN_ROWS) as u32,
+            (self.rows().div_ceil(ATTN_ROWS) * self.row_block_ctas()) as u32,
             (self.batch * self.kv_heads) as u32,
         ]
     }
@@ -539,6 +579,7 @@ impl TcAttentionPlan {
             ("KVPF", self.kv_prefetch as usize),
             ("MASKLA", self.mask_lookahead as usize),
             ("KVEARLY", self.kv_early as usize),
+            ("VSPLIT", self.row_block_ctas()),
         ];
         for (k, v) in values {
             text += &format!("#define {k} {v}\n");
@@ -813,5 +854,39 @@ mod tests {
             early,
             text.replace("#define KVEARLY 0\n", "#define KVEARLY 1\n")
         );
+        assert!(text.contains("#define VSPLIT 1\n"));
+    }
+
+    #[test]
+    fn the_head_split_doubles_the_row_blocks_and_halves_the_key_splits() {
+        let slots = H100_SMS * ATTN_CTAS_PER_SM;
+        // N=10: 36 splits of 7 row blocks fill the wave, so the doubled blocks take 18. N=1: 8
+        // splits (at least 64 keys each) leave room for twice the CTAs, so they stay.
+        for (tk, splits) in [(611, 8), (5651, 18)] {
+            let db = pi0_attention(tk).with_double_buffer(true);
+            let hs = db.clone().with_head_split(true, slots);
+            assert!(hs.head_split);
+            assert_eq!(hs.grid()[1], 2 * db.grid()[1]);
+            assert_eq!(hs.splits, splits, "{tk} keys");
+            assert!(hs.per_split * hs.splits >= tk && hs.per_split.is_multiple_of(ATTN_KEYS));
+            // One wave of the same slots, as before.
+            let ctas = |p: &TcAttentionPlan| p.grid().iter().product::<u32>();
+            assert!(ctas(&hs) <= slots as u32, "{tk} keys");
+            assert!(hs.defines().contains("#define VSPLIT 2\n"));
+            // Twice the slots give the plan's own splits back: what kernel-selftest compares
+            // bit for bit.
+            let wide = TcAttentionPlan::pi0_expert(tk, 2 * slots)
+                .with_double_buffer(true)
+                .with_head_split(true, 2 * slots);
+            assert_eq!((wide.per_split, wide.splits), (db.per_split, db.splits));
+        }
+        // Not without the double buffer, nor for padded head dims that are not whole 128s.
+        assert!(!pi0_attention(611).with_head_split(true, slots).head_split);
+        let (q, kv) = ([5 * 4 * 192, 4 * 192, 192], [300 * 192, 192, 192]);
+        let hd192 = TcAttentionPlan::new([1, 5, 300, 4, 1, 192], [q, kv, kv], None, false, 264, 64)
+            .unwrap()
+            .with_double_buffer(true);
+        assert!(hd192.double_buffer);
+        assert!(!hd192.with_head_split(true, slots).head_split);
     }
 }

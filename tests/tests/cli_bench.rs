@@ -47,6 +47,8 @@ fn a_small_bench_produces_every_table_json_and_svg() {
         "off".as_ref(),
         "--attn-kv-early".as_ref(),
         "on".as_ref(),
+        "--attn-head-split".as_ref(),
+        "on".as_ref(),
         "--gemm-reduce".as_ref(),
         "cluster".as_ref(),
         "--gemm-glu".as_ref(),
@@ -101,6 +103,7 @@ fn a_small_bench_produces_every_table_json_and_svg() {
     assert_eq!(j["attn_kv_prefetch"], true);
     assert_eq!(j["attn_mask_lookahead"], false);
     assert_eq!(j["attn_kv_early"], true);
+    assert_eq!(j["attn_head_split"], true);
     assert_eq!(j["head_in_loop"], false);
     // And the GEMM's (defaults: the reduce kernel, a separate GLU, 1 CTA per SM).
     assert_eq!(j["gemm_cluster_reduce"], true);

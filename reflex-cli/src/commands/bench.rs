@@ -113,6 +113,12 @@ pub struct BenchArgs {
     /// (`reflex_kernels::attention_kv_early`, off). An A/B knob.
     #[arg(long, value_enum)]
     pub attn_kv_early: Option<OnOff>,
+    /// The double-buffered attention runs each row block as two CTAs, each with every score but
+    /// half of V's columns (`on`), or as one (`off`). Default: the library's
+    /// (`reflex_kernels::attention_head_split`, off; not yet measured). An A/B knob; pair it
+    /// with `--attn-ctas-per-sm 3` (its 160 registers leave room for three CTAs per SM).
+    #[arg(long, value_enum)]
+    pub attn_head_split: Option<OnOff>,
     /// The tensor-core GEMM's A/B knobs.
     #[command(flatten)]
     pub gemm_args: crate::kernel_args::GemmArgs,
@@ -320,6 +326,8 @@ pub struct BenchReport {
     pub attn_mask_lookahead: bool,
     /// Whether the attention issued its next tile's copies before the scores (`--attn-kv-early`).
     pub attn_kv_early: bool,
+    /// Whether the attention split V's columns over two CTAs per row block (`--attn-head-split`).
+    pub attn_head_split: bool,
     /// Whether the head rows of `D` were written inside the loop's work (`--head-outside-loop`
     /// off).
     pub head_in_loop: bool,
@@ -369,7 +377,8 @@ pub enum AttnCombine {
     Lanes,
 }
 
-/// `--attn-kv-prefetch`, `--attn-mask-lookahead`, `--attn-kv-early`, `--fused-mlp`.
+/// `--attn-kv-prefetch`, `--attn-mask-lookahead`, `--attn-kv-early`, `--attn-head-split`,
+/// `--fused-mlp`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum OnOff {
     /// Switched on.
@@ -448,6 +457,9 @@ pub fn run(args: &BenchArgs, io: &mut Io<'_>) -> Result<()> {
     }
     if let Some(p) = args.attn_kv_early {
         reflex_kernels::set_attention_kv_early(p == OnOff::On);
+    }
+    if let Some(p) = args.attn_head_split {
+        reflex_kernels::set_attention_head_split(p == OnOff::On);
     }
     args.gemm_args.apply();
     let (setup, model) = match &args.random {
@@ -655,6 +667,7 @@ fn go<M: StreamingModel + 'static>(
         attn_kv_prefetch: reflex_kernels::attention_kv_prefetch(),
         attn_mask_lookahead: reflex_kernels::attention_mask_lookahead(),
         attn_kv_early: reflex_kernels::attention_kv_early(),
+        attn_head_split: reflex_kernels::attention_head_split(),
         head_in_loop: !args.head_outside_loop,
         gemm_cluster_reduce: reflex_kernels::gemm_cluster_reduce(),
         gemm_glu: reflex_kernels::gemm_glu(),

@@ -957,6 +957,10 @@ fn attention(
             p.with_part16(crate::attention_partials_16bit())
                 .with_chains4(crate::attention_s_chains4())
                 .with_double_buffer(crate::attention_double_buffer())
+                .with_head_split(
+                    crate::attention_head_split(),
+                    sms * crate::attention_ctas_per_sm(),
+                )
                 .with_combine_lanes(crate::attention_combine_lanes())
                 .with_kv_prefetch(crate::attention_kv_prefetch())
                 .with_mask_lookahead(crate::attention_mask_lookahead())

@@ -113,11 +113,13 @@ fn main() {
             (false, false, false, "_p16mla"),
             (true, false, false, "_dbp16mla"),
             (true, false, true, "_dbp16mlaearly"),
+            (true, false, false, "_dbp16mlahs"),
         ] {
             let plan = pi0_attention(tk, true, false, db)
                 .with_kv_prefetch(pf)
                 .with_mask_lookahead(!pf)
-                .with_kv_early(early);
+                .with_kv_early(early)
+                .with_head_split(v.ends_with("hs"), SMS * 3);
             cases.push((
                 format!("attention_{n}{v}"),
                 plan.defines() + COMMON + ATTENTION,

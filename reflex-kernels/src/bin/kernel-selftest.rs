@@ -845,6 +845,21 @@ impl Suite {
                 rk::set_attention_combine_lanes,
                 true,
             );
+            // V's columns over two CTAs per row block (`set_attention_head_split`), the planner
+            // aiming at `ctas` resident CTAs per SM.
+            let head_split = |on: bool, ctas: usize| {
+                let was = rk::attention_ctas_per_sm();
+                rk::set_attention_ctas_per_sm(ctas);
+                let y = with_switch(
+                    rk::attention_head_split,
+                    rk::set_attention_head_split,
+                    on,
+                    || variant(true, false, true),
+                );
+                rk::set_attention_ctas_per_sm(was);
+                y
+            };
+            let ctas = rk::attention_ctas_per_sm();
             let variants = [
                 (
                     "single-buffered, f32 partials",
@@ -861,11 +876,16 @@ impl Suite {
                 ("double-buffered, f32 partials", variant(false, false, true)),
                 ("combine over lanes", lanes),
                 ("combine, one lane", one_lane),
+                ("double-buffered, head split", head_split(true, ctas)),
+                (
+                    "double-buffered, head split, 3 CTAs/SM",
+                    head_split(true, 3),
+                ),
             ];
             // K and V prefetched into L2 (`set_attention_kv_prefetch`): a hint; the mask loaded
             // a tile ahead (`set_attention_mask_lookahead`, on by default) and the next tile's
             // copies issued before S (`set_attention_kv_early`): the same values. So the same
-            // bits with each as without, on both kernels.
+            // bits with each as without, on both kernels; and V's columns over two CTAs.
             let prefetched = [
                 (
                     "double-buffered: K/V prefetch",
@@ -902,6 +922,12 @@ impl Suite {
                 (
                     "double-buffered: early K/V copies",
                     on_off(rk::attention_kv_early, rk::set_attention_kv_early, true),
+                ),
+                // At twice the slots the split plan halves back to the default's own key
+                // splits (tc_plan's tests), so the same bits as one CTA per row block.
+                (
+                    "double-buffered: head split at twice the slots",
+                    (head_split(true, 2 * ctas), head_split(false, ctas)),
                 ),
             ];
             let qd: Vec<f32> = qv
@@ -1373,21 +1399,11 @@ impl Suite {
                 );
                 reflex_kernels::set_mlp_ctas_per_sm(was.0);
                 reflex_kernels::set_mlp_prefetch(was.1);
-                y.map(host)
+                // Declined (`None`): NaN, so every check of it fails.
+                y.map_or_else(|| vec![f64::NAN; m * d], host)
             };
             let case = format!("[{m}, {d}] → {f} → {d}");
-            let Some(got) = fused(2, MlpPrefetch::Off) else {
-                self.record(
-                    "mlp_glu fused",
-                    format!("{case}: did not run"),
-                    dtype,
-                    &vec![f64::NAN; r.len()],
-                    &r,
-                    &want,
-                    true,
-                );
-                continue;
-            };
+            let got = fused(2, MlpPrefetch::Off);
             self.record("mlp_glu fused", case.clone(), dtype, &got, &r, &want, true);
             let unfused = gemm_variant(false, true, 1, || {
                 let h = reflex_kernels::linear_glu(gate_up, &x, act).expect("the GLU epilogue");
@@ -1418,18 +1434,7 @@ impl Suite {
                 (2, MlpPrefetch::Whole, "whole weights requested"),
                 (2, MlpPrefetch::Down, "down requested"),
             ] {
-                let Some(other) = fused(ctas, pf) else {
-                    self.record(
-                        "mlp_glu fused",
-                        format!("{case}, {v}: did not run"),
-                        dtype,
-                        &vec![f64::NAN; r.len()],
-                        &r,
-                        &want,
-                        true,
-                    );
-                    continue;
-                };
+                let other = fused(ctas, pf);
                 self.record_tol(
                     "mlp_glu fused",
                     format!("{case}, {v} bits"),

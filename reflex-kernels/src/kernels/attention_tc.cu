@@ -18,14 +18,15 @@
 // combine's lanes per output: 1, 2, 4 or 8), KVPF (1: each CTA first asks L2 for a share of its
 // split's K and V past the first tile), MASKLA (1: each tile's mask bytes are loaded during the
 // tile before), KVEARLY (1: the double-buffered kernel issues tile t + 1's copies before S(t),
-// not after it). Head rows must be 16-byte aligned (the host checks).
+// not after it), VSPLIT (2: the double-buffered kernel's row blocks come in two CTAs, each with
+// every score but half of V's columns and of the output: half the accumulators; 1 otherwise). Head rows must be 16-byte aligned (the host checks).
 
 #if !defined(HD) || !defined(HDP) || !defined(G) || !defined(TQ) || !defined(TK) || \
     !defined(KVH) || !defined(BATCH) || !defined(QS0) || !defined(QS1) || !defined(QS2) || \
     !defined(KS0) || !defined(KS1) || !defined(KS2) || !defined(VS0) || !defined(VS1) || \
     !defined(VS2) || !defined(HAS_MASK) || !defined(MASK_T) || !defined(MASK_BS) || \
     !defined(PER) || !defined(SPLITS) || !defined(F16) || !defined(PART16) || !defined(CHAINS4) || \
-    !defined(CLANES) || !defined(KVPF) || !defined(MASKLA) || !defined(KVEARLY)
+    !defined(CLANES) || !defined(KVPF) || !defined(MASKLA) || !defined(KVEARLY) || !defined(VSPLIT)
 #error "attention_tc.cu: the host defines every parameter (tc_plan.rs)"
 #endif
 
@@ -34,22 +35,28 @@
 #define KT 16
 #define HCH (HDP / 8)
 #define NTO (HDP / 8)
+// V columns (and output columns) of one CTA, and their n8 tiles.
+#define VW (HDP / VSPLIT)
+#define NTV (VW / 8)
 #define START_MAX (-3.0e38f)
 #define MASKED (-2.3819763e38f)
 
 static_assert(HD % 8 == 0 && HDP % 64 == 0 && HDP >= HD, "16-byte head rows, 128-byte tile rows");
 static_assert(CLANES == 1 || CLANES == 2 || CLANES == 4 || CLANES == 8, "combine lanes divide a warp");
+static_assert(VSPLIT == 1 || (VSPLIT == 2 && VW % 64 == 0), "V in halves of whole 128-byte rows");
 static_assert(BR * HDP * 2 + 2 * KT * HDP * 2 <= 48 * 1024, "static shared memory");
 
 __device__ __forceinline__ u32 swz(u32 r, u32 c) { return c ^ (r & 7); }
 
 // One K or V tile (keys k0..k0 + KT of KV head kh) into `dst`, swizzled; keys past `kend` and
-// columns past HD are zero-filled.
+// columns past HD are zero-filled. CN 16-byte chunks of each row from chunk c0 (all of them, or
+// with VSPLIT one CTA's V columns).
+template <u32 CN = HCH>
 __device__ __forceinline__ void load_kv(u16* dst, const u16* __restrict__ src, size_t s0,
                                         size_t s1, size_t s2, u32 b, u32 kh, u32 k0, u32 kend,
-                                        u32 tid) {
-    for (u32 idx = tid; idx < KT * HCH; idx += 128) {
-        const u32 r = idx / HCH, c = idx % HCH, key = k0 + r;
+                                        u32 tid, u32 c0 = 0) {
+    for (u32 idx = tid; idx < KT * CN; idx += 128) {
+        const u32 r = idx / CN, c = c0 + idx % CN, key = k0 + r;
         const bool ok = key < kend && c < HD / 8;
         const size_t base = ok ? b * s0 + key * s1 + kh * s2 + c * 8 : 0;
         cp_async16(smem_addr(&dst[r * HDP + swz(r, c) * 8]), src + base, ok);
@@ -149,8 +156,9 @@ __device__ __forceinline__ u32 mask_bits(const MaskBytes& m) {
 
 // Scale, mask, online softmax of one tile's scores (rows g: elements 0,1; g + 8: 2,3): `s` becomes
 // P, and the running max `m`, sum `l` and output `o` are rescaled to the new max.
+template <int NT>
 __device__ __forceinline__ void online_softmax(float (&s)[2][4], float (&m)[2], float (&l)[2],
-                                               float (&o)[NTO][4], u32 masked,
+                                               float (&o)[NT][4], u32 masked,
                                                u32 k0, u32 kend, u32 t4, float scale) {
     float mx[2] = {START_MAX, START_MAX};
 #pragma unroll
@@ -185,7 +193,7 @@ __device__ __forceinline__ void online_softmax(float (&s)[2][4], float (&m)[2], 
             l[e >> 1] += p;
         }
 #pragma unroll
-    for (int j = 0; j < NTO; ++j) {
+    for (int j = 0; j < NT; ++j) {
         o[j][0] *= corr[0];
         o[j][1] *= corr[0];
         o[j][2] *= corr[1];
@@ -193,15 +201,17 @@ __device__ __forceinline__ void online_softmax(float (&s)[2][4], float (&m)[2], 
     }
 }
 
-// O += P·V over one tile: P's accumulator layout is the A fragment of an m16k16 tile.
-__device__ __forceinline__ void accumulate_pv(float (&o)[NTO][4], const float (&s)[2][4],
-                                              const u16* sV, u32 lane) {
+// O += P·V over one tile: P's accumulator layout is the A fragment of an m16k16 tile. NT output
+// n8 tiles from V's chunk c0.
+template <int NT>
+__device__ __forceinline__ void accumulate_pv(float (&o)[NT][4], const float (&s)[2][4],
+                                              const u16* sV, u32 lane, u32 c0 = 0) {
     u32 pa[4] = {pack2(s[0][0], s[0][1]), pack2(s[0][2], s[0][3]), pack2(s[1][0], s[1][1]),
                  pack2(s[1][2], s[1][3])};
 #pragma unroll
-    for (int nj = 0; nj < NTO / 2; ++nj) {
+    for (int nj = 0; nj < NT / 2; ++nj) {
         u32 vb[4];
-        const u32 r = lane & 15, c = nj * 2 + (lane >> 4);
+        const u32 r = lane & 15, c = c0 + nj * 2 + (lane >> 4);
         ldsm_x4_t(vb, smem_addr(&sV[r * HDP + swz(r, c) * 8]));
         mma16816(o[2 * nj], pa, vb[0], vb[1]);
         mma16816(o[2 * nj + 1], pa, vb[2], vb[3]);
@@ -209,10 +219,13 @@ __device__ __forceinline__ void accumulate_pv(float (&o)[NTO][4], const float (&
 }
 
 // The warp's rows out: the split's partial (accumulators or, with PART16, the normalised output;
-// then max and sum) or, without a split, the normalised output itself.
-__device__ __forceinline__ void write_rows(float (&o)[NTO][4], const float (&m)[2], float (&l)[2],
+// then max and sum) or, without a split, the normalised output itself. NT n8 tiles of columns
+// from col0; only the CTA at col0 = 0 writes max and sum (with VSPLIT both halves hold the same).
+template <int NT>
+__device__ __forceinline__ void write_rows(float (&o)[NT][4], const float (&m)[2], float (&l)[2],
                                            float* __restrict__ part, u16* __restrict__ out,
-                                           u32 split, u32 bkh, u32 b, u32 kh, u32 row0, u32 t4) {
+                                           u32 split, u32 bkh, u32 b, u32 kh, u32 row0, u32 t4,
+                                           u32 col0 = 0) {
 #pragma unroll
     for (int h = 0; h < 2; ++h) {
         l[h] += __shfl_xor_sync(0xffffffff, l[h], 1);
@@ -229,17 +242,17 @@ __device__ __forceinline__ void write_rows(float (&o)[NTO][4], const float (&m)[
         const float inv = 1.f / l[h];
         u32* po = (u32*)((u16*)part + prow * HD);
 #pragma unroll
-        for (int j = 0; j < NTO; ++j)
-            if (j * 8 + 2 * t4 < HD)
-                po[(j * 8 + 2 * t4) / 2] = pack2(o[j][2 * h] * inv, o[j][2 * h + 1] * inv);
+        for (int j = 0; j < NT; ++j)
+            if (col0 + j * 8 + 2 * t4 < HD)
+                po[(col0 + j * 8 + 2 * t4) / 2] = pack2(o[j][2 * h] * inv, o[j][2 * h + 1] * inv);
 #else
         float* po = part + prow * HD;
 #pragma unroll
-        for (int j = 0; j < NTO; ++j)
-            if (j * 8 + 2 * t4 < HD)
-                *(float2*)&po[j * 8 + 2 * t4] = make_float2(o[j][2 * h], o[j][2 * h + 1]);
+        for (int j = 0; j < NT; ++j)
+            if (col0 + j * 8 + 2 * t4 < HD)
+                *(float2*)&po[col0 + j * 8 + 2 * t4] = make_float2(o[j][2 * h], o[j][2 * h + 1]);
 #endif
-        if (t4 == 0) {
+        if (t4 == 0 && col0 == 0) {
             float* ml = part_ml(part, gridDim.z) + prow * 2;
             ml[0] = m[h];
             ml[1] = l[h];
@@ -249,9 +262,9 @@ __device__ __forceinline__ void write_rows(float (&o)[NTO][4], const float (&m)[
         const u32 tq = row / G, head = kh * G + row % G;
         u32* dst = (u32*)(out + (((size_t)b * TQ + tq) * (KVH * G) + head) * HD);
 #pragma unroll
-        for (int j = 0; j < NTO; ++j)
-            if (j * 8 + 2 * t4 < HD)
-                dst[(j * 8 + 2 * t4) / 2] = pack2(o[j][2 * h] * inv, o[j][2 * h + 1] * inv);
+        for (int j = 0; j < NT; ++j)
+            if (col0 + j * 8 + 2 * t4 < HD)
+                dst[(col0 + j * 8 + 2 * t4) / 2] = pack2(o[j][2 * h] * inv, o[j][2 * h + 1] * inv);
 #endif
     }
 }
@@ -259,7 +272,7 @@ __device__ __forceinline__ void write_rows(float (&o)[NTO][4], const float (&m)[
 // Where this thread works: its lane, warp and quad (g = lane / 4, t4 = lane % 4), and its CTA's
 // key split [kbeg, kend), row block rb and (batch, KV head).
 struct Cta {
-    u32 tid, lane, warp, g, t4, split, rb, bkh, b, kh, kbeg, kend;
+    u32 tid, lane, warp, g, t4, split, rb, vh, bkh, b, kh, kbeg, kend;
 };
 __device__ __forceinline__ Cta this_cta() {
     Cta c;
@@ -269,7 +282,8 @@ __device__ __forceinline__ Cta this_cta() {
     c.g = c.lane >> 2;
     c.t4 = c.lane & 3;
     c.split = blockIdx.x;
-    c.rb = blockIdx.y * BR;
+    c.rb = (blockIdx.y / VSPLIT) * BR;
+    c.vh = VSPLIT > 1 ? blockIdx.y % VSPLIT : 0;
     c.bkh = blockIdx.z;
     c.b = c.bkh / KVH;
     c.kh = c.bkh % KVH;
@@ -281,6 +295,8 @@ __device__ __forceinline__ Cta this_cta() {
 // grid (split, row block, batch·KVH), 128 threads. `part` holds SPLITS × [batch·KVH, ROWS, HD]
 // accumulators (f32; 16-bit normalised outputs with PART16), then SPLITS × [batch·KVH, ROWS, 2]
 // (max, sum); `out` is [B, TQ, H, HD].
+// V in halves (VSPLIT 2) only on the double-buffered kernel: the host never launches this one
+// with it.
 extern "C" __global__ void __launch_bounds__(128)
     reflex_attn_tc(const u16* __restrict__ q, const u16* __restrict__ k,
                    const u16* __restrict__ v, const MASK_T* __restrict__ mask,
@@ -400,10 +416,10 @@ static_assert(BR * QH <= 2 * KT * HDP, "Q's first half stages in slot 0");
 // the split's end: the group count holds).
 __device__ __forceinline__ void issue_next(u16* next, const u16* __restrict__ k,
                                            const u16* __restrict__ v, u32 b, u32 kh, u32 kn,
-                                           u32 kend, u32 tid) {
+                                           u32 kend, u32 tid, u32 vc0) {
     if (kn < kend) {
         load_kv(next, k, KS0, KS1, KS2, b, kh, kn, kend, tid);
-        load_kv(next + KT * HDP, v, VS0, VS1, VS2, b, kh, kn, kend, tid);
+        load_kv<VW / 8>(next + KT * HDP, v, VS0, VS1, VS2, b, kh, kn, kend, tid, vc0);
     }
     asm volatile("cp.async.commit_group;\n" ::);
 }
@@ -418,13 +434,15 @@ extern "C" __global__ void __launch_bounds__(128)
     const u32 tid = c.tid, lane = c.lane, warp = c.warp, t4 = c.t4, split = c.split, rb = c.rb;
     const u32 bkh = c.bkh, b = c.b, kh = c.kh, kbeg = c.kbeg, kend = c.kend;
     const float scale = rsqrtf((float)HD);
+    // This CTA's V (and output) columns: all of them, or with VSPLIT its half.
+    const u32 vc0 = c.vh * (VW / 8);
 
     // Q's first half into slot 0 (then registers), its second half into sQh, tile 0 into slot 1.
     load_q_cols<QH>(slots, q, b, kh, rb, 0, tid);
     load_q_cols<QH>(sQh, q, b, kh, rb, QH, tid);
     asm volatile("cp.async.commit_group;\n" ::);
     load_kv(slots + 2 * KT * HDP, k, KS0, KS1, KS2, b, kh, kbeg, kend, tid);
-    load_kv(slots + 3 * KT * HDP, v, VS0, VS1, VS2, b, kh, kbeg, kend, tid);
+    load_kv<VW / 8>(slots + 3 * KT * HDP, v, VS0, VS1, VS2, b, kh, kbeg, kend, tid, vc0);
     asm volatile("cp.async.commit_group;\n" ::);
 #if KVPF
     prefetch_kv(k, v, b, kh, kbeg + KT, kend, tid);
@@ -439,9 +457,9 @@ extern "C" __global__ void __launch_bounds__(128)
     }
     // Slot 0 is free once every warp has its Q: the loop's first barrier says so.
 
-    float o[NTO][4];
+    float o[NTV][4];
 #pragma unroll
-    for (int j = 0; j < NTO; ++j) o[j][0] = o[j][1] = o[j][2] = o[j][3] = 0.f;
+    for (int j = 0; j < NTV; ++j) o[j][0] = o[j][1] = o[j][2] = o[j][3] = 0.f;
     float m[2] = {START_MAX, START_MAX}, l[2] = {0.f, 0.f};
     const u32 row0 = rb + warp * 16 + c.g;
 
@@ -467,7 +485,7 @@ extern "C" __global__ void __launch_bounds__(128)
 #if KVEARLY
         // The next tile's copies in flight through S too, not only the softmax and P·V: per tile
         // the wait is then the copy's latency less the whole tile's work.
-        issue_next(slots + (cur ^ 1) * 2 * KT * HDP, k, v, b, kh, k0 + KT, kend, tid);
+        issue_next(slots + (cur ^ 1) * 2 * KT * HDP, k, v, b, kh, k0 + KT, kend, tid, vc0);
 #endif
 
         float s[2][4] = {{0.f, 0.f, 0.f, 0.f}, {0.f, 0.f, 0.f, 0.f}};
@@ -508,15 +526,15 @@ extern "C" __global__ void __launch_bounds__(128)
         if (k0 + KT < kend) {
             u16* next = slots + (cur ^ 1) * 2 * KT * HDP;
             load_kv(next, k, KS0, KS1, KS2, b, kh, k0 + KT, kend, tid);
-            load_kv(next + KT * HDP, v, VS0, VS1, VS2, b, kh, k0 + KT, kend, tid);
+            load_kv<VW / 8>(next + KT * HDP, v, VS0, VS1, VS2, b, kh, k0 + KT, kend, tid, vc0);
         }
         asm volatile("cp.async.commit_group;\n" ::);
 #endif
         online_softmax(s, m, l, o, masked, k0, kend, t4, scale);
-        accumulate_pv(o, s, sK + KT * HDP, lane);
+        accumulate_pv(o, s, sK + KT * HDP, lane, vc0);
         cur ^= 1;
     }
-    write_rows(o, m, l, part, out, split, bkh, b, kh, row0, t4);
+    write_rows(o, m, l, part, out, split, bkh, b, kh, row0, t4, c.vh * VW);
 }
 #endif  // HDP >= 128
 
