@@ -391,8 +391,11 @@ impl TcAttentionPlan {
     /// more; otherwise it stays on the single-buffered one) or the single-buffered one.
     pub fn with_double_buffer(self, double_buffer: bool) -> Self {
         let fits = self.head_dim.next_multiple_of(64) >= 128;
+        let double_buffer = double_buffer && fits;
         Self {
-            double_buffer: double_buffer && fits,
+            double_buffer,
+            // Only the double-buffered kernel splits V's columns.
+            head_split: self.head_split && double_buffer,
             ..self
         }
     }
@@ -882,6 +885,11 @@ mod tests {
         }
         // Not without the double buffer, nor for padded head dims that are not whole 128s.
         assert!(!pi0_attention(611).with_head_split(true, slots).head_split);
+        let single = pi0_attention(611)
+            .with_double_buffer(true)
+            .with_head_split(true, slots)
+            .with_double_buffer(false);
+        assert!(!single.head_split && single.grid()[1] == pi0_attention(611).grid()[1]);
         let (q, kv) = ([5 * 4 * 192, 4 * 192, 192], [300 * 192, 192, 192]);
         let hd192 = TcAttentionPlan::new([1, 5, 300, 4, 1, 192], [q, kv, kv], None, false, 264, 64)
             .unwrap()
