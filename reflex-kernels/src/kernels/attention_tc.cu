@@ -19,7 +19,8 @@
 // split's K and V past the first tile), MASKLA (1: each tile's mask bytes are loaded during the
 // tile before), KVEARLY (1: the double-buffered kernel issues tile t + 1's copies before S(t),
 // not after it), VSPLIT (2: the double-buffered kernel's row blocks come in two CTAs, each with
-// every score but half of V's columns and of the output: half the accumulators; 1 otherwise). Head rows must be 16-byte aligned (the host checks).
+// every score but half of V's columns and of the output: half the accumulators; 1 otherwise).
+// Head rows must be 16-byte aligned (the host checks).
 
 #if !defined(HD) || !defined(HDP) || !defined(G) || !defined(TQ) || !defined(TK) || \
     !defined(KVH) || !defined(BATCH) || !defined(QS0) || !defined(QS1) || !defined(QS2) || \

@@ -339,7 +339,8 @@ extern "C" __global__ void __launch_bounds__(THREADS)
                     ok[h] = q < QUADS && row < M && col < D;
                     at[h] = ok[h] ? (size_t)row * D + col : 0;
 #pragma unroll
-                    for (u32 p = 0; p < DSPLITS; ++p) v[h][p] = ld_cg4(ws + (size_t)p * M * D + at[h]);
+                    for (u32 p = 0; p < DSPLITS; ++p)
+                        v[h][p] = ld_cg4(ws + (size_t)p * M * D + at[h]);
                 }
 #pragma unroll
                 for (u32 h = 0; h < 2; ++h) {
