@@ -15,37 +15,46 @@ pub const MLP_MAX_COUNTERS: usize = 256;
 pub const MLP_MAX_CTAS: usize = 1024;
 /// u32s of the counter buffer: the counters, then the slots.
 pub const MLP_COUNTER_WORDS: usize = MLP_MAX_COUNTERS + MLP_MAX_CTAS;
-/// How the fused MLP asks L2 for its weights (a hint: the same bits in every mode). Pi0 N=1's
-/// loop with the fused MLP, interleaved on one H100 (2026-12-22, bench/gpu/RESULTS.md
-/// §00000000000000), against the unfused loop's 9.12-9.18 ms: `Off` 10.60 ms at 2 CTAs per SM,
-/// `Bulk` 12.27, `Lines` 11.18, `Whole` 10.94 (10.72 at 1 CTA per SM), `Down` 10.69 (**10.40 at
-/// 1 CTA per SM**, the defaults).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+/// How the fused MLP asks L2 for its weights (a hint: the same bits in every mode); the
+/// discriminant is the kernel's `PF`. Pi0 N=1's loop with the fused MLP, interleaved on one H100
+/// (2026-12-22, bench/gpu/RESULTS.md §00000000000000), against the unfused loop's 9.12-9.18 ms:
+/// `Off` 10.60 ms at 2 CTAs per SM, `Bulk` 12.27, `Lines` 11.18, `Whole` 10.94 (10.72 at 1 CTA
+/// per SM), `Down` 10.69 (**10.40 at 1 CTA per SM**, the defaults).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum MlpPrefetch {
     /// No request: the cp.async pipeline's own loads.
-    Off,
+    Off = 0,
     /// Hopper's bulk L2 prefetch, one request per weight row segment (64-128 bytes).
-    Bulk,
+    Bulk = 1,
     /// `prefetch.global.L2`, one per 32-byte sector, spread over the CTA's threads.
-    Lines,
+    Lines = 2,
     /// At the kernel's start, all of gate/up and down in 4 KiB bulk prefetches shared out over
     /// the grid (every byte requested before the first unit runs).
-    Whole,
+    Whole = 3,
     /// As [`MlpPrefetch::Whole`], down alone (it streams while gate/up runs). The default.
-    #[default]
-    Down,
+    Down = 4,
 }
 
 impl MlpPrefetch {
+    /// The default mode (the best measured).
+    pub const DEFAULT: Self = Self::Down;
+    /// Every mode, in `PF` order.
+    const ALL: [Self; 5] = [Self::Off, Self::Bulk, Self::Lines, Self::Whole, Self::Down];
+
     /// The kernel's `PF` value.
-    pub fn code(self) -> usize {
-        match self {
-            Self::Off => 0,
-            Self::Bulk => 1,
-            Self::Lines => 2,
-            Self::Whole => 3,
-            Self::Down => 4,
-        }
+    pub const fn code(self) -> usize {
+        self as usize
+    }
+
+    /// The mode of a `PF` value ([`MlpPrefetch::code`]); `Off` for any other.
+    pub fn from_code(code: usize) -> Self {
+        Self::ALL.get(code).copied().unwrap_or(Self::Off)
+    }
+}
+
+impl Default for MlpPrefetch {
+    fn default() -> Self {
+        Self::DEFAULT
     }
 }
 
@@ -242,6 +251,9 @@ mod tests {
             "#define PF 4\n",
         ] {
             assert!(defs.contains(want), "{want:?} in {defs}");
+        }
+        for pf in MlpPrefetch::ALL {
+            assert_eq!(MlpPrefetch::from_code(pf.code()), pf);
         }
         for (pf, code) in [
             (MlpPrefetch::Off, 0),

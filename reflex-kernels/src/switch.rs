@@ -25,7 +25,7 @@ static GEMM_CLUSTER: AtomicBool = AtomicBool::new(false);
 static GEMM_GLU: AtomicBool = AtomicBool::new(false);
 static GEMM_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(1);
 static FUSED_MLP: AtomicBool = AtomicBool::new(false);
-static MLP_PREFETCH: AtomicUsize = AtomicUsize::new(4);
+static MLP_PREFETCH: AtomicUsize = AtomicUsize::new(crate::mlp_plan::MlpPrefetch::DEFAULT.code());
 static MLP_CTAS_PER_SM: AtomicUsize = AtomicUsize::new(crate::mlp_plan::MLP_CTAS_PER_SM);
 
 /// Turns the fused kernels on or off for the whole process (on by default). Off, every function
@@ -301,14 +301,7 @@ pub fn set_mlp_prefetch(mode: crate::mlp_plan::MlpPrefetch) {
 
 /// How fused-MLP units ask L2 for their weights (see [`set_mlp_prefetch`]).
 pub fn mlp_prefetch() -> crate::mlp_plan::MlpPrefetch {
-    use crate::mlp_plan::MlpPrefetch;
-    match MLP_PREFETCH.load(Ordering::Relaxed) {
-        1 => MlpPrefetch::Bulk,
-        2 => MlpPrefetch::Lines,
-        3 => MlpPrefetch::Whole,
-        4 => MlpPrefetch::Down,
-        _ => MlpPrefetch::Off,
-    }
+    crate::mlp_plan::MlpPrefetch::from_code(MLP_PREFETCH.load(Ordering::Relaxed))
 }
 
 /// Sets the fused MLP's CTAs per multiprocessor (default

@@ -848,16 +848,19 @@ impl Suite {
             // V's columns over two CTAs per row block (`set_attention_head_split`), the planner
             // aiming at `ctas` resident CTAs per SM.
             let head_split = |on: bool, ctas: usize| {
-                let was = rk::attention_ctas_per_sm();
-                rk::set_attention_ctas_per_sm(ctas);
-                let y = with_switch(
-                    rk::attention_head_split,
-                    rk::set_attention_head_split,
-                    on,
-                    || variant(true, false, true),
-                );
-                rk::set_attention_ctas_per_sm(was);
-                y
+                with_switch(
+                    rk::attention_ctas_per_sm,
+                    rk::set_attention_ctas_per_sm,
+                    ctas,
+                    || {
+                        with_switch(
+                            rk::attention_head_split,
+                            rk::set_attention_head_split,
+                            on,
+                            || variant(true, false, true),
+                        )
+                    },
+                )
             };
             let ctas = rk::attention_ctas_per_sm();
             let variants = [
@@ -1385,20 +1388,14 @@ impl Suite {
             let ul = oracle::linear(&widen(&xv), &widen(&uw), None, d, f);
             let want = oracle::linear(&oracle::glu(&gl, &ul, act), &widen(&dw), None, f, d);
             let fused = |ctas: usize, pf: MlpPrefetch| {
-                let was = (
-                    reflex_kernels::mlp_ctas_per_sm(),
-                    reflex_kernels::mlp_prefetch(),
-                );
-                reflex_kernels::set_mlp_ctas_per_sm(ctas);
-                reflex_kernels::set_mlp_prefetch(pf);
-                let y = with_switch(
-                    reflex_kernels::fused_mlp,
-                    reflex_kernels::set_fused_mlp,
-                    true,
-                    || reflex_kernels::mlp_glu(gate_up, &down, &x, act),
-                );
-                reflex_kernels::set_mlp_ctas_per_sm(was.0);
-                reflex_kernels::set_mlp_prefetch(was.1);
+                use reflex_kernels as rk;
+                let y = with_switch(rk::mlp_ctas_per_sm, rk::set_mlp_ctas_per_sm, ctas, || {
+                    with_switch(rk::mlp_prefetch, rk::set_mlp_prefetch, pf, || {
+                        with_switch(rk::fused_mlp, rk::set_fused_mlp, true, || {
+                            rk::mlp_glu(gate_up, &down, &x, act)
+                        })
+                    })
+                });
                 // Declined (`None`): NaN, so every check of it fails.
                 y.map_or_else(|| vec![f64::NAN; m * d], host)
             };
@@ -1665,8 +1662,8 @@ fn gemm_variant<T>(cluster: bool, glu: bool, ctas: usize, f: impl FnOnce() -> T)
     y
 }
 
-/// Runs `f` with one of the kernels' on/off switches (`get`, `set`) at `on`, then restores it.
-fn with_switch<T>(get: fn() -> bool, set: fn(bool), on: bool, f: impl FnOnce() -> T) -> T {
+/// Runs `f` with one of the kernels' switches or knobs (`get`, `set`) at `on`, then restores it.
+fn with_switch<S: Copy, T>(get: fn() -> S, set: fn(S), on: S, f: impl FnOnce() -> T) -> T {
     let was = get();
     set(on);
     let y = f();
